@@ -1,0 +1,13 @@
+"""litevggt: a fast, checkpoint-compatible VGGT with geometry-aware cached token merging."""
+
+from .checkpoint import CheckpointError
+from .config import CameraHeadConfig, DinoConfig, DPTConfig, TrackHeadConfig, VGGTConfig
+from .models.aggregator import Aggregator
+from .models.vggt import VGGT, autocast_for
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "VGGT", "VGGTConfig", "DinoConfig", "CameraHeadConfig", "DPTConfig", "TrackHeadConfig", "Aggregator",
+    "CheckpointError", "autocast_for", "__version__",
+]

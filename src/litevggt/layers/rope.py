@@ -1,0 +1,69 @@
+"""2D rotary position embedding (rotate-half convention) and the patch-position grid."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+def patch_positions(num_frames: int, grid_hw: tuple[int, int], num_special: int, device: torch.device) -> Tensor:
+    """Integer (row, col) positions of every token of a frame, repeated for `num_frames` frames.
+
+    Patch (r, c) gets (r + 1, c + 1); the `num_special` leading tokens get (0, 0), so RoPE leaves
+    them unrotated. Returns int64 [num_frames, num_special + h*w, 2] with column 0 = row (y).
+    """
+    h, w = grid_hw
+    rows = torch.arange(1, h + 1, device=device).view(h, 1).expand(h, w)
+    cols = torch.arange(1, w + 1, device=device).view(1, w).expand(h, w)
+    grid = torch.stack([rows, cols], dim=-1).reshape(h * w, 2)  # [h*w, 2]
+    special = torch.zeros(num_special, 2, dtype=grid.dtype, device=device)
+    pos = torch.cat([special, grid], dim=0)  # [P, 2]
+    return pos.unsqueeze(0).expand(num_frames, -1, -1)  # [num_frames, P, 2]
+
+
+class RotaryEmbedding2D(nn.Module):
+    """2D RoPE: the first half of each head vector rotates with the row, the second with the column.
+
+    Within a half of size D: inv_freq_j = 1 / base^(2j/D), angles duplicated to length D, and
+    y = x*cos + rotate_half(x)*sin with rotate_half(x) = [-x[D/2:], x[:D/2]]. Parameter-free;
+    the cos/sin table is built per call (it is tiny), so no state is kept between calls.
+    """
+
+    def __init__(self, base: float = 100.0) -> None:
+        super().__init__()
+        self.base = float(base)
+
+    def tables(self, pos: Tensor, dim: int) -> tuple[Tensor, Tensor]:
+        """cos/sin lookup tables [max_pos + 1, dim] in float32 for one axis of size `dim`."""
+        inv_freq = 1.0 / (self.base ** (torch.arange(0, dim, 2, device=pos.device).float() / dim))
+        max_pos = int(pos.max()) + 1
+        angles = torch.outer(torch.arange(max_pos, device=pos.device).float(), inv_freq)  # [M, dim/2]
+        angles = torch.cat([angles, angles], dim=-1)  # [M, dim]
+        return angles.cos(), angles.sin()
+
+    @staticmethod
+    def _rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        half = x.shape[-1] // 2
+        rotated = torch.cat([-x[..., half:], x[..., :half]], dim=-1)
+        return x * cos + rotated * sin
+
+    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+        """Rotate q or k.
+
+        Args:
+            x: [B, heads, L, d] with d divisible by 4.
+            pos: int64 [B, L, 2] (row, col).
+        """
+        d = x.shape[-1]
+        if d % 4:
+            raise ValueError(f"2D RoPE needs a head dim divisible by 4; got {d}")
+        axis = d // 2
+        cos_t, sin_t = self.tables(pos, axis)
+        cos_t, sin_t = cos_t.to(x.dtype), sin_t.to(x.dtype)
+        out = []
+        for a, xa in enumerate((x[..., :axis], x[..., axis:])):
+            p = pos[..., a]  # [B, L]
+            cos = nn.functional.embedding(p, cos_t)[:, None]  # [B, 1, L, axis]
+            sin = nn.functional.embedding(p, sin_t)[:, None]
+            out.append(self._rotate(xa, cos, sin))
+        return torch.cat(out, dim=-1)

@@ -1,0 +1,117 @@
+"""The alternating-attention aggregator: DINOv2 patch tokens, camera/register tokens, and
+`depth` pairs of frame-wise and global attention blocks."""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor, nn
+
+from ..config import VGGTConfig
+from ..layers import Block, RotaryEmbedding2D, patch_positions
+from .dinov2 import DinoVisionTransformer
+
+_RESNET_MEAN = (0.485, 0.456, 0.406)
+_RESNET_STD = (0.229, 0.224, 0.225)
+
+# A global block runner: (block, tokens [B, S*P, C], pos [B, S*P, 2], layer index, context) -> tokens
+GlobalRunner = Callable[[nn.Module, Tensor, Optional[Tensor], int, object], Tensor]
+
+
+def expand_special(token: Tensor, B: int, S: int) -> Tensor:
+    """[1, 2, X, C] -> [B*S, X, C]: index 0 for frame 0 of each scene, index 1 for the others."""
+    first = token[:, :1].expand(B, 1, *token.shape[2:])
+    others = token[:, 1:].expand(B, S - 1, *token.shape[2:])
+    return torch.cat([first, others], dim=1).flatten(0, 1)  # [B*S, X, C]
+
+
+class Aggregator(nn.Module):
+    """VGGT's trunk.
+
+    forward(images [B, S, 3, H, W] in [0, 1]) -> (outputs, patch_start_idx), where outputs is a
+    list of `depth` entries [B, S, P, 2C] (frame-block output | global-block output); entries
+    not in ``cfg.kept_layers`` are None unless ``keep_all_layers`` (upstream behaviour).
+    """
+
+    def __init__(self, cfg: VGGTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.embed_dim
+        self.patch_size = cfg.patch_size
+        self.patch_start_idx = cfg.patch_start_idx
+        self.patch_embed = DinoVisionTransformer(cfg.dino, cfg.patch_size)
+        self.rope = RotaryEmbedding2D(cfg.rope_freq) if cfg.rope_freq > 0 else None
+
+        def make_block() -> Block:
+            return Block(C, cfg.num_heads, cfg.mlp_ratio, init_values=cfg.init_values, qk_norm=cfg.qk_norm,
+                         rope=self.rope)
+
+        self.frame_blocks = nn.ModuleList(make_block() for _ in range(cfg.depth))
+        self.global_blocks = nn.ModuleList(make_block() for _ in range(cfg.depth))
+        self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, C))
+        self.register_token = nn.Parameter(torch.zeros(1, 2, cfg.num_register_tokens, C))
+        self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
+
+    # ------------------------------------------------------------------ pieces reused by LiteAggregator
+    def embed(self, images: Tensor) -> tuple[Tensor, Tensor | None, tuple[int, int]]:
+        """Normalise, patch-embed and prepend special tokens.
+
+        Returns tokens [B*S, P, C], positions int64 [B*S, P, 2] (None without RoPE) and the grid (h, w).
+        """
+        B, S, _, H, W = images.shape
+        x = (images - self._resnet_mean) / self._resnet_std
+        patch = self.patch_embed(x.reshape(B * S, 3, H, W))  # [B*S, h*w, C]
+        h, w = H // self.patch_size, W // self.patch_size
+        camera = expand_special(self.camera_token, B, S).to(patch.dtype)
+        register = expand_special(self.register_token, B, S).to(patch.dtype)
+        tokens = torch.cat([camera, register, patch], dim=1)  # [B*S, P, C]
+        pos = None
+        if self.rope is not None:
+            pos = patch_positions(B * S, (h, w), self.patch_start_idx, images.device)
+        return tokens, pos, (h, w)
+
+    @staticmethod
+    def run_global(block: nn.Module, x: Tensor, pos: Tensor | None, layer: int, ctx: object) -> Tensor:
+        return block(x, pos)
+
+    def forward(self, images: Tensor, keep_all_layers: bool | None = None,
+                global_runner: GlobalRunner | None = None, ctx: object = None) -> tuple[list[Tensor | None], int]:
+        """Args:
+            images: [B, S, 3, H, W] in [0, 1], H and W multiples of the patch size.
+            keep_all_layers: override ``cfg.keep_all_layers`` for this call.
+            global_runner: replaces the plain call of each global block (used by token merging).
+            ctx: per-forward context handed to `global_runner`.
+        """
+        cfg = self.cfg
+        B, S, _, H, W = images.shape
+        tokens, pos, _ = self.embed(images)
+        P, C = tokens.shape[1], tokens.shape[2]
+        keep_all = cfg.keep_all_layers if keep_all_layers is None else keep_all_layers
+        kept = set(range(cfg.depth)) if keep_all else set(cfg.kept_layers)
+        run_global = global_runner or self.run_global
+        pos_global = None if pos is None else pos.reshape(B, S * P, 2)
+        outputs: list[Tensor | None] = []
+        frame_idx = global_idx = 0
+        for _ in range(cfg.depth // cfg.aa_block_size):
+            frame_out: list[Tensor] = []
+            global_out: list[Tensor] = []
+            for kind in cfg.aa_order:
+                for _ in range(cfg.aa_block_size):
+                    if kind == "frame":
+                        tokens = self.frame_blocks[frame_idx](tokens.reshape(B * S, P, C), pos)  # [B*S, P, C]
+                        frame_out.append(tokens)
+                        frame_idx += 1
+                    else:
+                        tokens = run_global(self.global_blocks[global_idx], tokens.reshape(B, S * P, C),
+                                            pos_global, global_idx, ctx)  # [B, S*P, C]
+                        global_out.append(tokens)
+                        global_idx += 1
+            for f, g in zip(frame_out, global_out):
+                layer = len(outputs)
+                if layer in kept:
+                    outputs.append(torch.cat([f.reshape(B, S, P, C), g.reshape(B, S, P, C)], dim=-1))
+                else:
+                    outputs.append(None)
+        return outputs, self.patch_start_idx

@@ -1,0 +1,142 @@
+"""VGGT: aggregator + camera / depth / point / track heads, checkpoint-compatible with facebook/VGGT-1B."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor, nn
+
+from ..config import VGGTConfig
+from ..heads import CameraHead, DPTHead, TrackHead
+from ..validation import check_images, check_query_points
+from .aggregator import Aggregator
+
+
+def autocast_for(device: torch.device | str, dtype: torch.dtype | None = None) -> contextlib.AbstractContextManager:
+    """The mixed-precision context upstream recommends for `device`.
+
+    CUDA: bf16 autocast on compute capability >= 8 (Ampere and newer), fp16 below; other
+    devices: no autocast (float32), unless `dtype` asks for one explicitly.
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        if dtype is None:
+            major, _ = torch.cuda.get_device_capability(device)
+            dtype = torch.bfloat16 if major >= 8 else torch.float16
+        return torch.autocast("cuda", dtype=dtype)
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=dtype)
+
+
+class VGGT(nn.Module):
+    """Visual Geometry Grounded Transformer.
+
+    Args:
+        config: the architecture (defaults to VGGT-1B). Disabled heads are None and have no keys.
+
+    forward(images, query_points=None) returns the upstream output dict:
+    pose_enc [B,S,9], pose_enc_list (4 x [B,S,9]), depth [B,S,H,W,1], depth_conf [B,S,H,W],
+    world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images [B,S,3,H,W] (eval mode only) and,
+    with query_points [B,N,2] (pixel x, y), track [B,S,N,2], vis [B,S,N], conf [B,S,N].
+    """
+
+    def __init__(self, config: VGGTConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or VGGTConfig()
+        if not isinstance(cfg, VGGTConfig):
+            raise TypeError(f"config must be a VGGTConfig; got {type(cfg).__name__}")
+        self.config = cfg
+        dim_in = 2 * cfg.embed_dim
+        taps = cfg.intermediate_layer_idx
+        self.aggregator = Aggregator(cfg)
+        self.camera_head = CameraHead(dim_in, cfg.camera) if cfg.enable_camera else None
+        dpt = dict(patch_size=cfg.patch_size, features=cfg.dpt.features, out_channels=cfg.dpt.out_channels,
+                   intermediate_layer_idx=taps, pos_embed=cfg.dpt.pos_embed)
+        self.point_head = DPTHead(dim_in, output_dim=4, activation="inv_log", conf_activation="expp1", **dpt) \
+            if cfg.enable_point else None
+        self.depth_head = DPTHead(dim_in, output_dim=2, activation="exp", conf_activation="expp1", **dpt) \
+            if cfg.enable_depth else None
+        t = cfg.track
+        self.track_head = TrackHead(dim_in, patch_size=cfg.patch_size, features=t.features, iters=t.iters,
+                                    predict_conf=t.predict_conf, stride=t.stride, corr_levels=t.corr_levels,
+                                    corr_radius=t.corr_radius, hidden_size=t.hidden_size,
+                                    out_channels=t.out_channels, intermediate_layer_idx=taps) \
+            if cfg.enable_track else None
+
+    # ------------------------------------------------------------------ forward
+    def run_aggregator(self, images: Tensor, **kwargs: Any) -> tuple[list[Tensor | None], int]:
+        """Hook for subclasses (LiteVGGT) that change how the aggregator runs."""
+        return self.aggregator(images, **kwargs)
+
+    def forward(self, images: Tensor, query_points: Tensor | None = None,
+                keep_all_layers: bool | None = None) -> dict[str, Any]:
+        """Args:
+            images: [S, 3, H, W] or [B, S, 3, H, W] RGB in [0, 1]; H, W multiples of the patch size.
+            query_points: [N, 2] or [B, N, 2] pixel (x, y) in frame 0, for the track head.
+            keep_all_layers: keep all aggregator outputs (upstream's memory use) for this call.
+
+        In eval mode this runs under ``torch.inference_mode()``; call ``model.train()`` for gradients.
+        """
+        images = check_images(images, self.config.patch_size)
+        if query_points is not None:
+            if self.track_head is None:
+                raise ValueError("query_points given but the track head is disabled (enable_track=False)")
+            query_points = check_query_points(query_points, images.shape[0])
+        mode = contextlib.nullcontext() if self.training else torch.inference_mode()
+        with mode:
+            return self._forward(images, query_points, keep_all_layers)
+
+    def _forward(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None) -> dict[str, Any]:
+        tokens, psi = self.run_aggregator(images, keep_all_layers=keep_all_layers)
+        chunk = self.config.frames_chunk_size
+        out: dict[str, Any] = {}
+        # The camera/depth/point heads run in float32 whatever autocast the caller chose (as upstream
+        # does on CUDA, but on the device actually in use).
+        with torch.autocast(images.device.type, enabled=False):
+            if self.camera_head is not None:
+                pose_list = self.camera_head(_as_float(tokens))
+                out["pose_enc"] = pose_list[-1]
+                out["pose_enc_list"] = pose_list
+            if self.depth_head is not None:
+                out["depth"], out["depth_conf"] = self.depth_head(_as_float(tokens), images, psi,
+                                                                  frames_chunk_size=chunk)
+            if self.point_head is not None:
+                out["world_points"], out["world_points_conf"] = self.point_head(_as_float(tokens), images, psi,
+                                                                                frames_chunk_size=chunk)
+        if query_points is not None and self.track_head is not None:
+            tracks, vis, conf = self.track_head(tokens, images, psi, query_points, frames_chunk_size=chunk)
+            out["track"], out["vis"] = tracks[-1], vis
+            if conf is not None:
+                out["conf"] = conf
+        if not self.training:
+            out["images"] = images
+        return out
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_pretrained(cls, source: str | os.PathLike | Mapping[str, Tensor], config: VGGTConfig | None = None,
+                        strict: bool = True, map_location: str | torch.device = "cpu", **kwargs: Any) -> "VGGT":
+        """Build a model and load weights strictly.
+
+        Args:
+            source: a ``.pt``/``.pth`` file (loaded with ``weights_only=True``), a ``.safetensors`` file,
+                a state dict, or a Hugging Face repo id such as ``facebook/VGGT-1B`` (needs
+                ``pip install 'litevggt[hub]'`` and network access, or a populated HF cache).
+            config: architecture; VGGT-1B by default.
+            strict: refuse missing or unexpected keys (the default). With ``strict=False`` the
+                incompatible keys are logged by name, never ignored silently.
+        """
+        from ..checkpoint import load_into
+
+        model = cls(config, **kwargs) if kwargs else cls(config)
+        load_into(model, source, strict=strict, map_location=map_location)
+        return model
+
+
+def _as_float(tokens: list[Tensor | None]) -> list[Tensor | None]:
+    """Aggregated tokens in float32 for the heads (they stay float32 under autocast anyway)."""
+    return [t if t is None or t.dtype == torch.float32 else t.float() for t in tokens]

@@ -1,0 +1,56 @@
+"""Input checks shared by every public entry point: clear errors instead of deep torch tracebacks."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def check_images(images: object, patch_size: int, name: str = "images", check_range: bool = True) -> Tensor:
+    """Validate and return images as [B, S, 3, H, W] (a [S, 3, H, W] input gets B = 1).
+
+    Raises TypeError/ValueError naming the argument, what was expected and what came.
+    """
+    expected = f"{name} must be [S,3,H,W] or [B,S,3,H,W] in [0,1] with H and W multiples of {patch_size}"
+    if not isinstance(images, Tensor):
+        raise TypeError(f"{expected}; got {type(images).__name__}")
+    if not images.is_floating_point():
+        raise TypeError(f"{expected} as a floating-point tensor; got dtype {images.dtype}")
+    if images.dim() == 4:
+        images = images.unsqueeze(0)
+    if images.dim() != 5:
+        raise ValueError(f"{expected}; got shape {tuple(images.shape)}")
+    B, S, C, H, W = images.shape
+    if B == 0 or S == 0:
+        raise ValueError(f"{expected}; got an empty batch or sequence {tuple(images.shape)}")
+    if C != 3:
+        raise ValueError(f"{expected} (3 RGB channels); got {C} channels in shape {tuple(images.shape)}")
+    if H % patch_size or W % patch_size or H == 0 or W == 0:
+        raise ValueError(f"{expected}; got H={H}, W={W} in shape {tuple(images.shape)}")
+    if check_range:
+        if not torch.isfinite(images).all():
+            raise ValueError(f"{name} contains NaN or inf values")
+        lo, hi = float(images.min()), float(images.max())
+        if lo < -1e-3 or hi > 1 + 1e-3:
+            raise ValueError(f"{name} must be RGB in [0, 1] (divide uint8 images by 255); got values in [{lo:.3g}, {hi:.3g}]")
+    return images
+
+
+def check_query_points(query_points: object, batch: int, name: str = "query_points") -> Tensor:
+    """Validate pixel (x, y) queries: [N, 2] or [B, N, 2] -> [B, N, 2]."""
+    expected = f"{name} must be [N,2] or [B,N,2] pixel (x, y) coordinates"
+    if not isinstance(query_points, Tensor):
+        raise TypeError(f"{expected}; got {type(query_points).__name__}")
+    if not query_points.is_floating_point():
+        raise TypeError(f"{expected} as a floating-point tensor; got dtype {query_points.dtype}")
+    if query_points.dim() == 2:
+        query_points = query_points.unsqueeze(0)
+    if query_points.dim() != 3 or query_points.shape[-1] != 2:
+        raise ValueError(f"{expected}; got shape {tuple(query_points.shape)}")
+    if query_points.shape[0] != batch:
+        raise ValueError(f"{name} has batch {query_points.shape[0]} but images have batch {batch}")
+    if query_points.shape[1] == 0:
+        raise ValueError(f"{expected}; got no points (shape {tuple(query_points.shape)})")
+    if not torch.isfinite(query_points).all():
+        raise ValueError(f"{name} contains NaN or inf values")
+    return query_points
