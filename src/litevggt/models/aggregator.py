@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-from typing import Callable, Optional
-
 import torch
 from torch import Tensor, nn
 
@@ -14,10 +12,6 @@ from .dinov2 import DinoVisionTransformer
 
 _RESNET_MEAN = (0.485, 0.456, 0.406)
 _RESNET_STD = (0.229, 0.224, 0.225)
-
-# A global block runner: (block, tokens [B, S*P, C], pos [B, S*P, 2], layer index, context) -> tokens
-GlobalRunner = Callable[[nn.Module, Tensor, Optional[Tensor], int, object], Tensor]
-
 
 def expand_special(token: Tensor, B: int, S: int) -> Tensor:
     """[1, 2, X, C] -> [B*S, X, C]: index 0 for frame 0 of each scene, index 1 for the others."""
@@ -72,17 +66,10 @@ class Aggregator(nn.Module):
             pos = patch_positions(B * S, (h, w), self.patch_start_idx, images.device)
         return tokens, pos, (h, w)
 
-    @staticmethod
-    def run_global(block: nn.Module, x: Tensor, pos: Tensor | None, layer: int, ctx: object) -> Tensor:
-        return block(x, pos)
-
-    def forward(self, images: Tensor, keep_all_layers: bool | None = None,
-                global_runner: GlobalRunner | None = None, ctx: object = None) -> tuple[list[Tensor | None], int]:
+    def forward(self, images: Tensor, keep_all_layers: bool | None = None) -> tuple[list[Tensor | None], int]:
         """Args:
             images: [B, S, 3, H, W] in [0, 1], H and W multiples of the patch size.
             keep_all_layers: override ``cfg.keep_all_layers`` for this call.
-            global_runner: replaces the plain call of each global block (used by token merging).
-            ctx: per-forward context handed to `global_runner`.
         """
         cfg = self.cfg
         B, S, _, H, W = images.shape
@@ -90,7 +77,6 @@ class Aggregator(nn.Module):
         P, C = tokens.shape[1], tokens.shape[2]
         keep_all = cfg.keep_all_layers if keep_all_layers is None else keep_all_layers
         kept = set(range(cfg.depth)) if keep_all else set(cfg.kept_layers)
-        run_global = global_runner or self.run_global
         pos_global = None if pos is None else pos.reshape(B, S * P, 2)
         outputs: list[Tensor | None] = []
         frame_idx = global_idx = 0
@@ -104,8 +90,8 @@ class Aggregator(nn.Module):
                         frame_out.append(tokens)
                         frame_idx += 1
                     else:
-                        tokens = run_global(self.global_blocks[global_idx], tokens.reshape(B, S * P, C),
-                                            pos_global, global_idx, ctx)  # [B, S*P, C]
+                        tokens = self.global_blocks[global_idx](tokens.reshape(B, S * P, C),
+                                                                pos_global)  # [B, S*P, C]
                         global_out.append(tokens)
                         global_idx += 1
             for f, g in zip(frame_out, global_out):

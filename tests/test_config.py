@@ -1,0 +1,86 @@
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from litevggt import VGGT, VGGTConfig
+
+MANIFEST = Path(__file__).parent / "data" / "vggt1b_params.tsv"
+
+
+def read_manifest() -> dict[str, tuple[int, ...]]:
+    rows = MANIFEST.read_text().splitlines()[1:]
+    out = {}
+    for row in rows:
+        name, shape, dtype = row.split("\t")
+        assert dtype == "float32"
+        out[name] = tuple(int(s) for s in shape.split("x"))
+    return out
+
+
+def test_default_state_dict_equals_manifest_on_meta():
+    with torch.device("meta"):
+        model = VGGT()
+    sd = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    manifest = read_manifest()
+    assert sorted(set(manifest) - set(sd)) == []
+    assert sorted(set(sd) - set(manifest)) == []
+    assert {k: v for k, v in sd.items() if manifest[k] != v} == {}
+    assert list(sd) == list(manifest), "key order differs from the official checkpoint"
+    assert sum(p.numel() for p in model.parameters()) == 1_256_537_516
+    assert not model.aggregator.patch_embed.mask_token.requires_grad
+
+
+def test_heads_can_be_disabled_and_keys_vanish():
+    with torch.device("meta"):
+        model = VGGT(VGGTConfig(enable_track=False, enable_point=False))
+    keys = model.state_dict().keys()
+    assert not any(k.startswith(("track_head.", "point_head.")) for k in keys)
+    assert any(k.startswith("depth_head.") for k in keys)
+
+
+def test_from_upstream_mirrors_tiny_config(tiny_config):
+    assert tiny_config == VGGTConfig.tiny()
+    raw = json.loads((Path(__file__).parent / "data" / "tiny_config.json").read_text())
+    assert VGGTConfig.from_upstream(raw) == tiny_config  # dict form
+    assert VGGTConfig.from_upstream(raw["modules"]) == tiny_config  # bare modules mapping
+
+
+def test_from_upstream_rejects_inconsistent_taps():
+    raw = json.loads((Path(__file__).parent / "data" / "tiny_config.json").read_text())
+    raw["modules"]["point_head"]["args"]["intermediate_layer_idx"] = [0, 1, 2, 2]
+    with pytest.raises(ValueError, match="different aggregator layers"):
+        VGGTConfig.from_upstream(raw)
+
+
+def test_from_upstream_missing_head_disables_it():
+    raw = json.loads((Path(__file__).parent / "data" / "tiny_config.json").read_text())
+    del raw["modules"]["track_head"]
+    assert VGGTConfig.from_upstream(raw).enable_track is False
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(embed_dim=100, num_heads=16), "divisible"),
+    (dict(intermediate_layer_idx=(4, 11, 17, 30)), "intermediate_layer_idx"),
+    (dict(intermediate_layer_idx=(4, 11)), "4 layers"),
+    (dict(aa_order=("frame", "frame")), "aa_order"),
+    (dict(depth=0), "depth"),
+])
+def test_invalid_config_rejected(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        VGGTConfig(**kw)
+
+
+def test_kept_layers_are_taps_plus_last():
+    cfg = VGGTConfig()
+    assert cfg.kept_layers == (4, 11, 17, 23)
+    assert VGGTConfig(intermediate_layer_idx=(1, 2, 3, 4)).kept_layers == (1, 2, 3, 4, 23)
+    assert VGGTConfig(keep_all_layers=True).kept_layers == tuple(range(24))
+
+
+def test_config_dict_roundtrip():
+    cfg = VGGTConfig.tiny(enable_track=False)
+    assert VGGTConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match="unknown VGGTConfig fields"):
+        VGGTConfig.from_dict({"embed_dimm": 3})
