@@ -4,10 +4,13 @@ from .checkpoint import CheckpointError
 from .config import CameraHeadConfig, DinoConfig, DPTConfig, TrackHeadConfig, VGGTConfig
 from .models.aggregator import Aggregator
 from .models.vggt import VGGT, autocast_for
+from .merge import MergeConfig
+from .lite import LiteAggregator, LiteVGGT, MergeReport, is_patched, merging_disabled, patch, set_merge_config, unpatch
 
 __version__ = "0.1.0"
 
 __all__ = [
     "VGGT", "VGGTConfig", "DinoConfig", "CameraHeadConfig", "DPTConfig", "TrackHeadConfig", "Aggregator",
-    "CheckpointError", "autocast_for", "__version__",
+    "CheckpointError", "autocast_for", "__version__", "MergeConfig", "LiteAggregator", "LiteVGGT", "MergeReport",
+    "patch", "unpatch", "merging_disabled", "is_patched", "set_merge_config",
 ]

@@ -1,0 +1,209 @@
+"""Configuration of geometry-aware cached token merging (LiteVGGT, sections 3.3-3.4).
+
+`MergeConfig()` is the paper's method: GA map = 0.7 * norm(grad) + 0.3 * norm(var), the top 10% of
+patch tokens per frame protected, one destination per 2x2 cell in frames >= 1, all first-frame
+tokens destinations, the plan recomputed every 6 global layers (0, 6, 12, 18) and reused in between.
+
+Layer indices here are *global-attention* layer indices (0 .. depth-1 of the aggregator's global
+blocks), not block indices of the whole aggregator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+METHODS = ("ga", "naive", "none")
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class MergeConfig:
+    """How (and whether) global attention merges tokens.
+
+    Attributes:
+        method: ``"ga"`` (the paper: GA-guided protection and anchors), ``"naive"`` (a uniformly
+            random destination per cell, no protection; the baseline of section 3.2) or ``"none"``
+            (no merging; the model equals vanilla VGGT).
+        grad_weight: weight alpha of the normalised Sobel-gradient map in the GA map (official: 0.7).
+        var_weight: weight beta of the normalised token-variance map in the GA map (official: 0.3).
+        var_window: side of the (odd) local window on the patch grid over which token variance is
+            taken.
+        var_proj_dim: tokens are projected to this many channels by a fixed, seeded random matrix
+            before the variance (for speed); 0 = use all channels.
+        protect_ratio: fraction of patch tokens per frame (the top GA scores, ``floor(ratio*Hp*Wp)``
+            tokens) that are never merged. Used by ``"ga"`` only; ``"naive"`` protects nothing.
+        anchor_stride: cell size ``(rows, cols)`` on the patch grid; frames >= 1 get one destination
+            per cell. At grid sizes that are not multiples, the last row/column of cells is partial.
+        recompute_layers: global layers at which the plan (partition + matching) is rebuilt; the
+            layers in between reuse the latest plan. Strictly increasing, first entry ==
+            ``start_layer``. ``None`` = no caching: a fresh plan at every merged layer.
+        start_layer: global layers before it attend over all tokens (no merging).
+        size_weighted: add log(cluster size) to each merged key's logit (ToMe's proportional
+            attention; beyond the paper, off by default).
+        specials_absorb: special tokens (camera + registers) are destinations that sources may
+            merge into (the official code's behaviour, default). False keeps them as themselves,
+            outside the matching.
+        seed: seeds the variance projection and naive's random anchors (explicit generators only).
+        match_chunk_size: sources scored per chunk in the similarity search; ``None`` = adaptive
+            (a fixed budget of score elements per chunk).
+        frame_window: experiment beyond the paper: a source may only merge into destinations of
+            frames within +-window of its own frame, frame 0 always allowed. ``None`` = all frames.
+    """
+
+    method: str = "ga"
+    grad_weight: float = 0.7
+    var_weight: float = 0.3
+    var_window: int = 3
+    var_proj_dim: int = 32
+    protect_ratio: float = 0.1
+    anchor_stride: tuple[int, int] = (2, 2)
+    recompute_layers: tuple[int, ...] | None = (0, 6, 12, 18)
+    start_layer: int = 0
+    size_weighted: bool = False
+    specials_absorb: bool = True
+    seed: int = 0
+    match_chunk_size: int | None = None
+    frame_window: int | None = None
+
+    def __post_init__(self) -> None:
+        _check(self.method in METHODS,
+               f"MergeConfig.method must be one of {METHODS}; got {self.method!r}")
+        for name in ("grad_weight", "var_weight"):
+            v = getattr(self, name)
+            _check(_is_real(v) and v >= 0, f"MergeConfig.{name} must be a finite number >= 0; got {v!r}")
+        _check(self.grad_weight + self.var_weight > 0,
+               "MergeConfig.grad_weight and var_weight must not both be 0; "
+               f"got grad_weight={self.grad_weight!r}, var_weight={self.var_weight!r}")
+        _check(_is_int(self.var_window) and self.var_window >= 1 and self.var_window % 2 == 1,
+               f"MergeConfig.var_window must be an odd int >= 1; got {self.var_window!r}")
+        _check(_is_int(self.var_proj_dim) and self.var_proj_dim >= 0,
+               f"MergeConfig.var_proj_dim must be an int >= 0 (0 = no projection); got {self.var_proj_dim!r}")
+        _check(_is_real(self.protect_ratio) and 0 <= self.protect_ratio < 1,
+               f"MergeConfig.protect_ratio must be a number in [0, 1); got {self.protect_ratio!r}")
+        stride = self.anchor_stride
+        _check(isinstance(stride, (tuple, list)) and len(stride) == 2
+               and all(_is_int(s) and s >= 1 for s in stride),
+               f"MergeConfig.anchor_stride must be two ints >= 1 (rows, cols); got {stride!r}")
+        object.__setattr__(self, "anchor_stride", (int(stride[0]), int(stride[1])))
+        _check(_is_int(self.start_layer) and self.start_layer >= 0,
+               f"MergeConfig.start_layer must be an int >= 0; got {self.start_layer!r}")
+        layers = self.recompute_layers
+        if layers is not None:
+            _check(isinstance(layers, (tuple, list)) and len(layers) > 0 and all(_is_int(i) for i in layers),
+                   "MergeConfig.recompute_layers must be None (every layer) or a non-empty tuple of ints; "
+                   f"got {layers!r}")
+            layers = tuple(int(i) for i in layers)
+            _check(all(a < b for a, b in zip(layers, layers[1:])),
+                   f"MergeConfig.recompute_layers must be strictly increasing; got {layers!r}")
+            _check(layers[0] == self.start_layer,
+                   "MergeConfig.recompute_layers must start at start_layer (the first merged layer builds "
+                   f"the plan; earlier layers do not merge); got {layers!r} with start_layer={self.start_layer}")
+            object.__setattr__(self, "recompute_layers", layers)
+        for name in ("size_weighted", "specials_absorb"):
+            _check(isinstance(getattr(self, name), bool),
+                   f"MergeConfig.{name} must be a bool; got {getattr(self, name)!r}")
+        _check(_is_int(self.seed) and self.seed >= 0, f"MergeConfig.seed must be an int >= 0; got {self.seed!r}")
+        _check(self.match_chunk_size is None or (_is_int(self.match_chunk_size) and self.match_chunk_size >= 1),
+               f"MergeConfig.match_chunk_size must be None (adaptive) or an int >= 1; got {self.match_chunk_size!r}")
+        _check(self.frame_window is None or (_is_int(self.frame_window) and self.frame_window >= 0),
+               f"MergeConfig.frame_window must be None (all frames) or an int >= 0; got {self.frame_window!r}")
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def enabled(self) -> bool:
+        """Whether any layer merges."""
+        return self.method != "none"
+
+    @property
+    def uses_scores(self) -> bool:
+        """Whether the partition needs a GA map (method ``"ga"``)."""
+        return self.method == "ga"
+
+    @property
+    def effective_protect_ratio(self) -> float:
+        """The protection actually applied: ``protect_ratio`` for ``"ga"``, 0 otherwise."""
+        return float(self.protect_ratio) if self.method == "ga" else 0.0
+
+    def num_protected(self, num_patches: int) -> int:
+        """Protected patch tokens per frame: ``floor(protect_ratio * num_patches)``.
+
+        A relative epsilon keeps the floor exact where the product is an integer in exact
+        arithmetic (0.29 * 100 is 28.999999999999996 in floats).
+        """
+        return int(math.floor(self.effective_protect_ratio * num_patches * (1 + 1e-12)))
+
+    def merges_at(self, layer: int) -> bool:
+        """Whether global layer ``layer`` attends over merged tokens."""
+        _check(_is_int(layer) and layer >= 0, f"layer must be an int >= 0; got {layer!r}")
+        return self.enabled and layer >= self.start_layer
+
+    def recompute_at(self, layer: int) -> bool:
+        """Whether global layer ``layer`` builds a fresh plan (otherwise it reuses the cached one)."""
+        if not self.merges_at(layer):
+            return False
+        return self.recompute_layers is None or layer in self.recompute_layers
+
+    def plan_layer(self, layer: int) -> int | None:
+        """The global layer whose plan ``layer`` uses (``None`` where it does not merge)."""
+        if not self.merges_at(layer):
+            return None
+        if self.recompute_layers is None:
+            return layer
+        return max(i for i in self.recompute_layers if i <= layer)
+
+    def replace(self, **changes: Any) -> "MergeConfig":
+        return replace(self, **changes)
+
+    # ------------------------------------------------------------------ presets
+    @classmethod
+    def paper(cls, **overrides: Any) -> "MergeConfig":
+        """The paper's method (the defaults): plan recomputed at global layers 0, 6, 12, 18."""
+        return cls(**overrides)
+
+    @classmethod
+    def official(cls, **overrides: Any) -> "MergeConfig":
+        """As the official code: plan recomputed at global layers 0, 6, 15, 20."""
+        return cls(**{"recompute_layers": (0, 6, 15, 20), **overrides})
+
+    @classmethod
+    def every_layer(cls, **overrides: Any) -> "MergeConfig":
+        """GA merging with no plan cache: a fresh plan at every merged layer."""
+        return cls(**{"recompute_layers": None, **overrides})
+
+    @classmethod
+    def once(cls, **overrides: Any) -> "MergeConfig":
+        """One plan, built at the first merged layer and reused by every later layer."""
+        start = overrides.get("start_layer", 0)
+        return cls(**{"recompute_layers": (start,), **overrides})
+
+    @classmethod
+    def naive(cls, **overrides: Any) -> "MergeConfig":
+        """The naive baseline: a random destination per cell, no protection, a plan at every layer."""
+        return cls(**{"method": "naive", "protect_ratio": 0.0, "recompute_layers": None, **overrides})
+
+    @classmethod
+    def none(cls, **overrides: Any) -> "MergeConfig":
+        """No merging: global attention over all tokens (vanilla VGGT)."""
+        return cls(**{"method": "none", **overrides})
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "MergeConfig":
+        presets = {"paper": cls.paper, "official": cls.official, "every_layer": cls.every_layer,
+                   "once": cls.once, "naive": cls.naive, "none": cls.none}
+        if name not in presets:
+            raise ValueError(f"unknown merge preset {name!r}; expected one of {sorted(presets)}")
+        return presets[name](**overrides)

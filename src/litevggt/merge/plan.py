@@ -1,0 +1,556 @@
+"""Partition, matching and merge/unmerge for LiteVGGT's cached token merging (section 3.4).
+
+Pure functions over two frozen dataclasses, in the style of ToMe's ``bipartite_soft_matching``:
+
+    part = build_partition(scores, num_special, cfg)     # who is kept, who absorbs, who merges
+    plan = match(part, metric, cfg)                      # each source -> its most similar absorber
+    xm = merge(plan, x)                                  # [B, N, F] -> [B, K, F] (slot means)
+    x = unmerge(plan, ym)                                # [B, K, F] -> [B, N, F] (copies)
+
+A plan is built at the layers of ``cfg.recompute_layers`` and reused by the layers in between
+(the "cache" lives with the caller, for one forward).
+
+Token layout: ``x [B, N, C]`` with ``N = S * P`` frame-major and ``P = T + Hp * Wp`` per frame:
+``T = num_special`` special tokens (camera + registers) then the patch grid row-major. Frame 0 is
+the world anchor.
+
+Partition, per frame (all vectorised over batch items and frames):
+- protected ("GA tokens", method ga only): the top ``k = floor(protect_ratio * Hp * Wp)`` patch
+  tokens by GA score (ties: lowest index). They are kept as themselves: they neither give nor
+  absorb.
+- destinations (absorbers): every special token (``cfg.specials_absorb``; else kept as
+  themselves), every unprotected token of frame 0, and in frames >= 1 one token per cell of
+  ``anchor_stride = (sr, sc)`` patches: the cell's lowest-GA unprotected token (ties: lowest
+  index; naive: a uniformly random token of the cell). Cells cover rows ``r // sr`` and columns
+  ``c // sc``; where ``sr`` or ``sc`` does not divide the grid, the last row/column of cells is
+  partial (1x2, 2x1 or 1x1 at stride 2) and still gets one destination. A cell whose tokens are
+  all protected has none.
+- sources: every other patch token of frames >= 1.
+Nothing is in two sets, so nothing enters attention twice.
+
+Slots: the K kept tokens of a batch item (specials, frame 0, protected, destinations) in
+increasing position order; items are padded to the largest K (a fully protected cell lowers K).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import torch
+import torch.nn.functional as F
+
+from .config import MergeConfig
+from .ga import ga_map
+
+# Score elements ([chunk, K] per batch item) per similarity chunk when match_chunk_size is None:
+# 2**23 float32 scores = 32 MiB, plus a bool mask of the same size with frame_window.
+MATCH_SCORE_BUDGET = 1 << 23
+
+
+class TokenRole(IntEnum):
+    """Role of a token position in a partition."""
+
+    SOURCE = 0  # merged into its most similar destination
+    DESTINATION = 1  # kept; absorbs sources
+    KEPT = 2  # kept as itself; absorbs nothing (protected tokens; specials if not specials_absorb)
+
+
+@dataclass(frozen=True, eq=False)
+class Partition:
+    """Which tokens are kept, which absorb, which are merged away. Tensors on the scores' device.
+
+    Attributes:
+        role: [B, N] int8 `TokenRole` of every position.
+        protected: [B, S, Hp*Wp] bool, the GA-protected patch tokens.
+        kept_idx: [B, K] long, positions of the kept tokens in increasing order (entries past
+            ``kept_len`` are padding: arbitrary distinct positions, masked by ``kept_mask``).
+        kept_mask: [B, K] bool, True for real slots.
+        kept_len: [B] long, real slots per item.
+        is_absorber: [B, K] bool, slots that sources may merge into (False for padding).
+        src_idx: [B, M] long, positions of the sources in increasing order (padding past
+            ``src_len``: arbitrary distinct non-source positions, masked by ``src_mask``).
+        src_mask: [B, M] bool.
+        src_len: [B] long.
+        slot_of: [B, N] long, slot of each kept position, -1 for sources.
+        num_frames, num_special, grid: S, T and (Hp, Wp).
+    """
+
+    role: torch.Tensor
+    protected: torch.Tensor
+    kept_idx: torch.Tensor
+    kept_mask: torch.Tensor
+    kept_len: torch.Tensor
+    is_absorber: torch.Tensor
+    src_idx: torch.Tensor
+    src_mask: torch.Tensor
+    src_len: torch.Tensor
+    slot_of: torch.Tensor
+    num_frames: int
+    num_special: int
+    grid: tuple[int, int]
+    min_kept: int  # min over items of kept_len (padding exists iff min_kept < K)
+
+    @property
+    def batch_size(self) -> int:
+        return self.role.shape[0]
+
+    @property
+    def num_tokens(self) -> int:
+        """N = S * P."""
+        return self.role.shape[1]
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """P = T + Hp * Wp."""
+        return self.num_special + self.grid[0] * self.grid[1]
+
+    @property
+    def num_slots(self) -> int:
+        """K, the padded number of tokens entering attention."""
+        return self.kept_idx.shape[1]
+
+    @property
+    def padded(self) -> bool:
+        """Whether some item has fewer than K real slots (attention must then mask padding)."""
+        return self.min_kept < self.num_slots
+
+
+@dataclass(frozen=True)
+class MergeStats:
+    """Plain-number summary of a plan (computing it synchronises with the device)."""
+
+    kept_tokens: tuple[int, ...]  # per batch item
+    total_tokens: int  # N
+    kept_fraction: float  # mean over items of kept / N
+    num_sources: int  # over the batch
+    num_absorbers: int
+    mean_sources_per_absorber: float
+    mean_cluster_size: float  # tokens per slot, over absorbers that took at least one source
+    max_cluster_size: int
+    frac_sources_to_first_frame: float  # sources whose destination lies in frame 0
+
+    def as_dict(self) -> dict[str, object]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True, eq=False)
+class MergePlan:
+    """A partition plus the matching: everything merge/unmerge need, for one cache period.
+
+    Attributes:
+        partition: the `Partition` it was matched on.
+        assign: [B, N] long, the slot (0..K-1) every position maps to: its own slot for kept
+            tokens, its destination's slot for sources.
+        sizes: [B, K] long, tokens per slot (0 for padding).
+        flat_assign: [B*N] long, ``assign`` offset by ``b * K``: the single index of merge/unmerge.
+    """
+
+    partition: Partition
+    assign: torch.Tensor
+    sizes: torch.Tensor
+    flat_assign: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.assign.shape[0]
+
+    @property
+    def num_tokens(self) -> int:
+        return self.assign.shape[1]
+
+    @property
+    def num_slots(self) -> int:
+        return self.sizes.shape[1]
+
+    @property
+    def kept_idx(self) -> torch.Tensor:
+        return self.partition.kept_idx
+
+    @property
+    def kept_mask(self) -> torch.Tensor:
+        return self.partition.kept_mask
+
+    @property
+    def kept_len(self) -> torch.Tensor:
+        return self.partition.kept_len
+
+    @property
+    def is_absorber(self) -> torch.Tensor:
+        return self.partition.is_absorber
+
+    @property
+    def padded(self) -> bool:
+        return self.partition.padded
+
+    def destination(self) -> torch.Tensor:
+        """[B, N] long: the position whose slot each position maps to (itself for kept tokens)."""
+        return self.partition.kept_idx.gather(1, self.assign)
+
+    def stats(self) -> MergeStats:
+        """Kept tokens, cluster sizes and where sources go (synchronises with the device)."""
+        part = self.partition
+        is_src = part.role == TokenRole.SOURCE  # [B, N]
+        n_src = int(is_src.sum())
+        absorbing = part.is_absorber  # [B, K]
+        n_abs = int(absorbing.sum())
+        clusters = self.sizes[absorbing & (self.sizes > 1)]
+        dst_frame = self.destination() // part.tokens_per_frame  # [B, N]
+        to_first = int((is_src & (dst_frame == 0)).sum())
+        kept = tuple(int(k) for k in part.kept_len.tolist())
+        N = self.num_tokens
+        return MergeStats(
+            kept_tokens=kept, total_tokens=N, kept_fraction=sum(kept) / (len(kept) * N),
+            num_sources=n_src, num_absorbers=n_abs,
+            mean_sources_per_absorber=n_src / max(n_abs, 1),
+            mean_cluster_size=float(clusters.float().mean()) if clusters.numel() else 1.0,
+            max_cluster_size=int(self.sizes.max()) if self.sizes.numel() else 0,
+            frac_sources_to_first_frame=to_first / max(n_src, 1),
+        )
+
+
+# ---------------------------------------------------------------------------------- counting
+def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: MergeConfig) -> int:
+    """Tokens per scene entering global attention when no cell is fully protected.
+
+    In general, per scene: ``K = S*T + Hp*Wp + sum_{s>=1} (k + #cells of frame s with at least one
+    unprotected token)``, with ``k = floor(protect_ratio * Hp*Wp)`` (0 for naive). With no fully
+    protected cell this is ``K = S*T + Hp*Wp + (S-1) * (k + ceil(Hp/sr) * ceil(Wp/sc))``, the value
+    returned. That holds whenever k is below the smallest cell's size (always for naive, k = 0; note
+    that at grid sizes not divisible by the stride the partial cells are smaller, down to 1x1);
+    otherwise it is an upper bound and ``Partition.kept_len`` holds the exact count per item.
+    Method ``"none"`` gives ``S * (T + Hp*Wp)``.
+
+    Args:
+        num_frames: S.
+        num_special: T (special tokens per frame).
+        grid: (Hp, Wp).
+        cfg: merge configuration.
+    """
+    S, T, (Hp, Wp) = int(num_frames), int(num_special), (int(grid[0]), int(grid[1]))
+    if S < 1 or T < 0 or Hp < 1 or Wp < 1:
+        raise ValueError(f"need num_frames >= 1, num_special >= 0, grid >= (1, 1); got {S}, {T}, {(Hp, Wp)}")
+    HW = Hp * Wp
+    if not cfg.enabled:
+        return S * (T + HW)
+    sr, sc = cfg.anchor_stride
+    cells = math.ceil(Hp / sr) * math.ceil(Wp / sc)
+    return S * T + HW + (S - 1) * (cfg.num_protected(HW) + cells)
+
+
+# ---------------------------------------------------------------------------------- partition
+def _cells(t: torch.Tensor, stride: tuple[int, int]) -> torch.Tensor:
+    """[F, Hc*sr, Wc*sc] -> [F, Hc, Wc, sr*sc] (real 2-D cells: permute before flattening)."""
+    Fn, Hg, Wg = t.shape
+    sr, sc = stride
+    t = t.view(Fn, Hg // sr, sr, Wg // sc, sc)  # [F, Hc, sr, Wc, sc]
+    return t.permute(0, 1, 3, 2, 4).reshape(Fn, Hg // sr, Wg // sc, sr * sc)  # [F, Hc, Wc, sr*sc]
+
+
+def _uncells(t: torch.Tensor, stride: tuple[int, int]) -> torch.Tensor:
+    """Inverse of `_cells`: [F, Hc, Wc, sr*sc] -> [F, Hc*sr, Wc*sc]."""
+    Fn, Hc, Wc, _ = t.shape
+    sr, sc = stride
+    t = t.view(Fn, Hc, Wc, sr, sc).permute(0, 1, 3, 2, 4)  # [F, Hc, sr, Wc, sc]
+    return t.reshape(Fn, Hc * sr, Wc * sc)  # [F, Hc*sr, Wc*sc]
+
+
+def _anchors(key: torch.Tensor, eligible: torch.Tensor, stride: tuple[int, int]) -> torch.Tensor:
+    """One anchor per cell: the eligible token of lowest key (ties: lowest index in the cell).
+
+    Args:
+        key: [F, Hp, Wp] floating, finite.
+        eligible: [F, Hp, Wp] bool.
+        stride: (sr, sc).
+
+    Returns:
+        [F, Hp, Wp] bool, True at the anchors (none in a cell without eligible tokens).
+    """
+    Fn, Hp, Wp = key.shape
+    sr, sc = stride
+    ph, pw = (-Hp) % sr, (-Wp) % sc
+    key = key.masked_fill(~eligible, math.inf)
+    key = F.pad(key, (0, pw, 0, ph), value=math.inf)  # [F, Hc*sr, Wc*sc]
+    elig = F.pad(eligible, (0, pw, 0, ph), value=False)  # [F, Hc*sr, Wc*sc]
+    key_c, elig_c = _cells(key, stride), _cells(elig, stride)  # [F, Hc, Wc, sr*sc]
+    local = key_c.argmin(dim=-1, keepdim=True)  # [F, Hc, Wc, 1], first minimum
+    has = elig_c.any(dim=-1, keepdim=True)  # [F, Hc, Wc, 1]
+    onehot = torch.zeros_like(elig_c).scatter_(-1, local, has)  # [F, Hc, Wc, sr*sc]
+    return _uncells(onehot, stride)[:, :Hp, :Wp]  # [F, Hp, Wp]
+
+
+def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeConfig,
+                    generator: torch.Generator | None = None, *,
+                    shape: tuple[int, int, int, int] | None = None,
+                    device: torch.device | str | None = None) -> Partition:
+    """Partition every frame's tokens into kept (specials, frame 0, protected, destinations) and
+    sources; see the module docstring for the rules.
+
+    Args:
+        scores: [B, S, Hp, Wp] GA map (higher = more important). Required for method ``"ga"``;
+            for ``"naive"`` only its shape and device are used and it may be None.
+        num_special: T, special tokens at the start of every frame.
+        cfg: merge configuration (method, protect_ratio, anchor_stride, specials_absorb, seed).
+        generator: naive only: the generator of the random anchors (drawn on its device, then
+            moved); None = ``torch.Generator().manual_seed(cfg.seed)`` on the CPU.
+        shape: (B, S, Hp, Wp) when ``scores`` is None.
+        device: device of the partition when ``scores`` is None.
+
+    Returns:
+        A `Partition` on the scores' device.
+    """
+    if not cfg.enabled:
+        raise ValueError("MergeConfig.method 'none' builds no partition; got method='none'")
+    if not (isinstance(num_special, int) and num_special >= 0):
+        raise ValueError(f"num_special must be an int >= 0; got {num_special!r}")
+    if scores is not None:
+        if scores.dim() != 4 or not scores.dtype.is_floating_point:
+            raise ValueError(f"scores must be a floating [B, S, Hp, Wp] tensor; got {tuple(scores.shape)} "
+                             f"{scores.dtype}")
+        if shape is not None and tuple(shape) != tuple(scores.shape):
+            raise ValueError(f"shape {tuple(shape)} does not match scores {tuple(scores.shape)}")
+        B, S, Hp, Wp = scores.shape
+        device = scores.device
+    elif cfg.uses_scores:
+        raise ValueError("scores (the GA map, [B, S, Hp, Wp]) are required for method 'ga'; got None")
+    elif shape is None or len(shape) != 4:
+        raise ValueError(f"shape=(B, S, Hp, Wp) is required when scores is None; got {shape!r}")
+    else:
+        B, S, Hp, Wp = (int(v) for v in shape)
+    if min(B, S, Hp, Wp) < 1:
+        raise ValueError(f"B, S, Hp, Wp must all be >= 1; got {(B, S, Hp, Wp)}")
+    T, HW = num_special, Hp * Wp
+    N, BS = S * (T + HW), B * S
+
+    # Protection: top-k GA scores per frame, ties to the lowest index (stable sort).
+    k = cfg.num_protected(HW)
+    protected = torch.zeros(BS, HW, dtype=torch.bool, device=device)  # [B*S, Hp*Wp]
+    if k > 0:
+        assert scores is not None
+        flat = scores.reshape(BS, HW)  # [B*S, Hp*Wp]
+        if bool(torch.isnan(flat).any()):
+            raise ValueError("scores contain NaN")
+        top = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :k]  # [B*S, k]
+        protected.scatter_(1, top, True)
+
+    # Anchors: the lowest key among a cell's unprotected tokens.
+    if cfg.method == "ga":
+        assert scores is not None
+        fmax = torch.finfo(scores.dtype).max
+        key = scores.reshape(BS, Hp, Wp).clamp(-fmax, fmax)  # [B*S, Hp, Wp], inf -> finite
+    else:  # naive: uniform over the cell's tokens
+        gen = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
+        key = torch.rand(BS, Hp, Wp, generator=gen, device=gen.device).to(device)  # [B*S, Hp, Wp]
+    eligible = ~protected.view(BS, Hp, Wp)  # [B*S, Hp, Wp]
+    anchor = _anchors(key, eligible, cfg.anchor_stride).reshape(B, S, HW)  # [B, S, Hp*Wp]
+    protected = protected.view(B, S, HW)  # [B, S, Hp*Wp]
+
+    src, dst, keep = int(TokenRole.SOURCE), int(TokenRole.DESTINATION), int(TokenRole.KEPT)
+    # torch.where, not boolean-mask assignment: no host sync.
+    patch_role = torch.where(anchor, dst, src).to(torch.int8)  # [B, S, Hp*Wp]
+    patch_role[:, 0] = dst  # the whole first frame
+    patch_role = torch.where(protected, keep, patch_role).to(torch.int8)  # [B, S, Hp*Wp]
+    special_role = torch.full((B, S, T), dst if cfg.specials_absorb else keep, dtype=torch.int8,
+                              device=device)  # [B, S, T]
+    role = torch.cat([special_role, patch_role], dim=2).view(B, N)  # [B, S*P]
+
+    kept = role != src  # [B, N]
+    kept_len = kept.sum(dim=1)  # [B]
+    K, min_kept = int(kept_len.max()), int(kept_len.min())
+    order = torch.argsort((~kept).to(torch.int8), dim=1, stable=True)  # kept first, [B, N]
+    kept_idx = order[:, :K].contiguous()  # [B, K]
+    kept_mask = torch.arange(K, device=device) < kept_len[:, None]  # [B, K]
+    src_len = N - kept_len  # [B]
+    M = N - min_kept
+    src_idx = torch.argsort(kept.to(torch.int8), dim=1, stable=True)[:, :M].contiguous()  # [B, M]
+    src_mask = torch.arange(M, device=device) < src_len[:, None]  # [B, M]
+    slot_of = torch.where(kept, kept.cumsum(dim=1) - 1, -1)  # [B, N]
+    is_absorber = (role.gather(1, kept_idx) == dst) & kept_mask  # [B, K]
+    return Partition(role=role, protected=protected, kept_idx=kept_idx, kept_mask=kept_mask,
+                     kept_len=kept_len, is_absorber=is_absorber, src_idx=src_idx, src_mask=src_mask,
+                     src_len=src_len, slot_of=slot_of, num_frames=S, num_special=T, grid=(Hp, Wp),
+                     min_kept=min_kept)
+
+
+# ---------------------------------------------------------------------------------- matching
+def match_chunk_size(cfg: MergeConfig, batch_size: int, num_slots: int) -> int:
+    """Sources per similarity chunk: ``cfg.match_chunk_size``, or ``MATCH_SCORE_BUDGET // (B*K)``
+    (at least 1)."""
+    if cfg.match_chunk_size is not None:
+        return cfg.match_chunk_size
+    return max(1, MATCH_SCORE_BUDGET // max(1, batch_size * num_slots))
+
+
+def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig) -> MergePlan:
+    """Send every source to its most cosine-similar absorber of the same batch item.
+
+    Scores are computed in chunks of sources (`match_chunk_size`) so memory stays bounded, in the
+    metric's dtype: a float32 metric is the safe default; bfloat16/float16 metrics work but produce
+    more near-ties (resolved deterministically, to the lowest slot). With ``cfg.frame_window = w``
+    a source of frame f only considers absorbers of frames ``|f' - f| <= w`` and frame 0 (which
+    always holds absorbers, as ``protect_ratio < 1``).
+
+    Args:
+        partition: from `build_partition`.
+        metric: [B, N, C] features to compare (e.g. the tokens or keys of the layer).
+        cfg: merge configuration (frame_window, match_chunk_size).
+
+    Returns:
+        A `MergePlan`.
+    """
+    part = partition
+    B, N, K = part.batch_size, part.num_tokens, part.num_slots
+    if metric.dim() != 3 or metric.shape[:2] != (B, N):
+        raise ValueError(f"metric must be [B={B}, N={N}, C]; got {tuple(metric.shape)}")
+    if not metric.dtype.is_floating_point:
+        raise TypeError(f"metric must be floating point; got {metric.dtype}")
+    device = part.role.device
+    C = metric.shape[2]
+    P = part.tokens_per_frame
+    m = F.normalize(metric.to(device), dim=-1)  # [B, N, C]
+    kept_t = m.gather(1, part.kept_idx[..., None].expand(B, K, C)).transpose(1, 2)  # [B, C, K]
+    slot_frame = part.kept_idx // P  # [B, K]
+    allowed_base = part.is_absorber[:, None, :]  # [B, 1, K]
+    first = (slot_frame == 0)[:, None, :]  # [B, 1, K]
+
+    M = part.src_idx.shape[1]
+    best = torch.empty(B, M, dtype=torch.long, device=device)  # [B, M]
+    chunk = match_chunk_size(cfg, B, K)
+    for start in range(0, M, chunk):
+        idx = part.src_idx[:, start:start + chunk]  # [B, c]
+        c = idx.shape[1]
+        feats = m.gather(1, idx[..., None].expand(B, c, C))  # [B, c, C]
+        sim = torch.bmm(feats, kept_t)  # [B, c, K]
+        allowed = allowed_base
+        if cfg.frame_window is not None:
+            near = ((idx // P)[:, :, None] - slot_frame[:, None, :]).abs() <= cfg.frame_window  # [B, c, K]
+            allowed = allowed & (near | first)
+        sim = sim.masked_fill(~allowed, -math.inf)
+        best[:, start:start + c] = sim.argmax(dim=-1)  # first maximum = lowest slot
+
+    own = part.slot_of.gather(1, part.src_idx)  # [B, M], the padding entries' own slots
+    values = torch.where(part.src_mask, best, own)  # [B, M]
+    assign = part.slot_of.scatter(1, part.src_idx, values)  # [B, N]
+    sizes = torch.zeros(B, K, dtype=torch.long, device=device).scatter_add_(
+        1, assign, torch.ones_like(assign))  # [B, K]
+    flat_assign = (assign + torch.arange(B, device=device)[:, None] * K).reshape(B * N)  # [B*N]
+    return MergePlan(partition=part, assign=assign, sizes=sizes, flat_assign=flat_assign)
+
+
+# ---------------------------------------------------------------------------------- merge / unmerge
+def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    if not dtype.is_floating_point:
+        raise TypeError(f"merge needs floating-point tokens; got {dtype}")
+    return torch.promote_types(dtype, torch.float32)
+
+
+def merge(plan: MergePlan, x: torch.Tensor) -> torch.Tensor:
+    """Mean of each slot's tokens: a destination becomes the mean of itself and its sources, other
+    kept tokens stay themselves, padding slots are 0.
+
+    One ``index_add`` over the flattened batch. Sums are accumulated in at least float32 (half
+    inputs), then the result is cast back to ``x.dtype``.
+
+    Args:
+        plan: from `match`.
+        x: [B, N, ...] tokens (e.g. [B, N, C], or q/k/v as [B, N, h*d]).
+
+    Returns:
+        [B, K, ...] with the dtype and device of ``x``.
+    """
+    B, N, K = plan.batch_size, plan.num_tokens, plan.num_slots
+    if x.dim() < 2 or x.shape[:2] != (B, N):
+        raise ValueError(f"x must be [B={B}, N={N}, ...]; got {tuple(x.shape)}")
+    feat = x.shape[2:]
+    acc = _acc_dtype(x.dtype)
+    flat = x.reshape(B * N, -1).to(acc)  # [B*N, F]
+    out = torch.zeros(B * K, flat.shape[1], dtype=acc, device=x.device)  # [B*K, F]
+    out = out.index_add(0, plan.flat_assign, flat)  # [B*K, F]
+    out = out / plan.sizes.reshape(B * K, 1).clamp_min(1).to(acc)
+    return out.to(x.dtype).view(B, K, *feat)  # [B, K, ...]
+
+
+def unmerge(plan: MergePlan, y: torch.Tensor) -> torch.Tensor:
+    """Copy every slot's value back to all positions it stands for (one gather).
+
+    Args:
+        plan: from `match`.
+        y: [B, K, ...].
+
+    Returns:
+        [B, N, ...] with the dtype and device of ``y``.
+    """
+    B, N, K = plan.batch_size, plan.num_tokens, plan.num_slots
+    if y.dim() < 2 or y.shape[:2] != (B, K):
+        raise ValueError(f"y must be [B={B}, K={K}, ...]; got {tuple(y.shape)}")
+    feat = y.shape[2:]
+    flat = y.reshape(B * K, -1)  # [B*K, F]
+    return flat.index_select(0, plan.flat_assign).view(B, N, *feat)  # [B, N, ...]
+
+
+def attention_bias(plan: MergePlan, dtype: torch.dtype, size_weighted: bool = True) -> torch.Tensor | None:
+    """Additive key bias for attention over the K slots, or None where it would be all zeros.
+
+    ``log(size)`` per slot with ``size_weighted`` (ToMe's proportional attention: a merged key
+    counts as many times as the tokens it stands for), else 0; ``-inf`` on padding slots either
+    way (``log 0``). Every row keeps finite entries, so softmax never sees an all ``-inf`` row.
+    Without ``size_weighted`` and without padding the bias is zero and None is returned, so the
+    caller's attention can stay on mask-free (flash) kernels.
+
+    Args:
+        plan: from `match`.
+        dtype: dtype of the bias (that of the attention logits).
+        size_weighted: add log(size).
+
+    Returns:
+        [B, 1, 1, K] (broadcastable to SDPA's ``attn_mask`` [B, h, K, K]) or None.
+    """
+    B, K = plan.batch_size, plan.num_slots
+    if size_weighted:
+        bias = plan.sizes.to(torch.float32).log()  # [B, K], -inf where size 0
+    elif plan.padded:
+        zero = torch.zeros((), dtype=torch.float32, device=plan.sizes.device)
+        bias = torch.where(plan.kept_mask, zero, -math.inf)  # [B, K]
+    else:
+        return None
+    return bias.to(dtype).view(B, 1, 1, K)  # [B, 1, 1, K]
+
+
+# ---------------------------------------------------------------------------------- one call
+def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_size: int,
+               cfg: MergeConfig, *, metric: torch.Tensor | None = None,
+               proj: torch.Tensor | torch.Generator | None = None,
+               generator: torch.Generator | None = None) -> MergePlan:
+    """GA map (method ga) -> partition -> matching, from one layer's global-attention input.
+
+    Args:
+        x: [B, N, C] tokens, ``N = S * (T + Hp*Wp)``; their patch tokens feed the variance map.
+        images: [B, S, 3, H, W] in [0, 1]; the patch grid is ``(H // patch_size, W // patch_size)``.
+        num_special: T.
+        patch_size: pixels per patch side.
+        cfg: merge configuration.
+        metric: [B, N, C'] features for the cosine matching; None = ``x``.
+        proj: variance projection (see `ga_map`).
+        generator: naive's anchor generator (see `build_partition`).
+
+    Returns:
+        A `MergePlan`.
+    """
+    if x.dim() != 3:
+        raise ValueError(f"x must be [B, N, C]; got {tuple(x.shape)}")
+    if images.dim() != 5:
+        raise ValueError(f"images must be [B, S, 3, H, W]; got {tuple(images.shape)}")
+    B, N, C = x.shape
+    S, H, W = images.shape[1], images.shape[3], images.shape[4]
+    Hp, Wp = H // patch_size, W // patch_size
+    P = num_special + Hp * Wp
+    if images.shape[0] != B or N != S * P:
+        raise ValueError(f"x {tuple(x.shape)} does not match images {tuple(images.shape)}: expected "
+                         f"[B={images.shape[0]}, S*P={S}*{P}, C] with P = {num_special} + {Hp}*{Wp}")
+    scores = None
+    if cfg.uses_scores:
+        patch = x.view(B, S, P, C)[:, :, num_special:]  # [B, S, Hp*Wp, C]
+        scores = ga_map(images, patch, cfg, proj, patch_size=patch_size)  # [B, S, Hp, Wp]
+    part = build_partition(scores, num_special, cfg, generator, shape=(B, S, Hp, Wp), device=x.device)
+    return match(part, x if metric is None else metric, cfg)

@@ -1,0 +1,202 @@
+"""LiteVGGT wiring: patch/unpatch, exactness where merging is off, plan caching, batching."""
+
+import pytest
+import torch
+from torch import nn
+
+import litevggt
+from litevggt import LiteAggregator, LiteVGGT, MergeConfig, VGGT, VGGTConfig, merging_disabled, patch, unpatch
+from litevggt.layers import Block, RotaryEmbedding2D, patch_positions
+from litevggt.lite import merged_attention
+from litevggt.merge import plan as plan_mod
+from litevggt.checkpoint import save_checkpoint
+from conftest import load_case
+
+KEYS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
+
+
+def outputs(model, images):
+    out = model(images)
+    return {k: out[k] for k in KEYS}
+
+
+def assert_equal(a, b):
+    for k in KEYS:
+        assert torch.equal(a[k], b[k]), k
+
+
+@pytest.fixture(scope="module")
+def images():
+    return load_case("b2")[0]["images"]  # [2, 2, 3, 70, 42]: odd 5x3 grid, non-square
+
+
+@pytest.fixture(scope="module")
+def seq_images():
+    g = torch.Generator().manual_seed(0)
+    base = load_case("sq")[0]["images"]  # [1, 3, 3, 56, 56]
+    extra = (base.roll(7, dims=-1) * 0.8 + 0.1 * torch.rand(1, 3, 3, 56, 56, generator=g)).clamp(0, 1)
+    return torch.cat([base, extra], dim=1)  # [1, 6, 3, 56, 56]
+
+
+def test_method_none_equals_vanilla(tiny_model, images):
+    lite = LiteVGGT.from_vggt(tiny_model, merge=MergeConfig.none())
+    assert_equal(outputs(lite, images), outputs(tiny_model, images))
+
+
+def test_merging_changes_outputs_and_reports(tiny_model, seq_images):
+    lite = LiteVGGT.from_vggt(tiny_model)
+    assert isinstance(lite.aggregator, LiteAggregator)
+    out = lite(seq_images)
+    ref = tiny_model(seq_images)
+    assert not torch.equal(out["depth"], ref["depth"])
+    stats = lite.last_merge_stats
+    S, P = 6, 5 + 16
+    assert stats.total_tokens == S * P
+    expected = plan_mod.count_kept(S, 5, (4, 4), lite.merge_config)
+    assert set(stats.tokens_per_layer.values()) == {expected} and expected < S * P
+    assert stats.plan_layers == [0]  # tiny has 4 global layers; (0, 6, 12, 18) -> only 0
+
+
+def test_patch_unpatch_bit_identical_and_idempotent(tiny_config, tiny_state_dict, images):
+    model = VGGT.from_pretrained(tiny_state_dict, config=tiny_config).eval()
+    ref = outputs(model, images)
+    keys = list(model.state_dict())
+    n_params = sum(p.numel() for p in model.parameters())
+    patch(model)
+    once = outputs(model, images)
+    patch(model)
+    assert_equal(outputs(model, images), once)
+    assert list(model.state_dict()) == keys
+    assert sum(p.numel() for p in model.parameters()) == n_params
+    assert litevggt.is_patched(model)
+    with merging_disabled(model):
+        assert_equal(outputs(model, images), ref)
+    assert_equal(outputs(model, images), once)
+    unpatch(model)
+    assert not litevggt.is_patched(model)
+    assert type(model.aggregator) is litevggt.Aggregator and type(model.aggregator.global_blocks[0]) is Block
+    assert_equal(outputs(model, images), ref)
+    assert not any(k.startswith("_litevggt") for m in model.modules() for k in m.__dict__)
+
+
+def test_from_vggt_sources_agree(tmp_path, tiny_model, tiny_config, tiny_state_dict, seq_images):
+    from_model = LiteVGGT.from_vggt(tiny_model)
+    path = save_checkpoint(tiny_state_dict, tmp_path / "tiny.safetensors")
+    from_path = LiteVGGT.from_vggt(path, config=tiny_config).eval()
+    from_sd = LiteVGGT.from_vggt(tiny_state_dict, config=tiny_config).eval()
+    a = outputs(from_model, seq_images)
+    assert_equal(a, outputs(from_path, seq_images))
+    assert_equal(a, outputs(from_sd, seq_images))
+    # weights shared, not copied; the source model is left unpatched
+    assert from_model.aggregator.camera_token.data_ptr() == tiny_model.aggregator.camera_token.data_ptr()
+    assert not litevggt.is_patched(tiny_model)
+    with pytest.raises(litevggt.CheckpointError, match="missing keys"):
+        LiteVGGT.from_vggt({k: v for k, v in tiny_state_dict.items() if "depth_head" not in k}, config=tiny_config)
+
+
+def test_plan_built_exactly_at_configured_layers(monkeypatch):
+    cfg = VGGTConfig.tiny(depth=8, intermediate_layer_idx=(1, 3, 5, 7), enable_track=False)
+    calls = []
+    real = plan_mod.match
+
+    def counting(part, metric, mc):
+        calls.append(1)
+        return real(part, metric, mc)
+
+    monkeypatch.setattr(plan_mod, "match", counting)
+    images = torch.rand(1, 4, 3, 42, 56, generator=torch.Generator().manual_seed(1))
+    for merge, layers in [(MergeConfig(recompute_layers=(0, 3, 6)), [0, 3, 6]),
+                          (MergeConfig.every_layer(), list(range(8))),
+                          (MergeConfig.once(start_layer=2), [2]),
+                          (MergeConfig.naive(), list(range(8)))]:
+        calls.clear()
+        model = LiteVGGT(cfg, merge).eval()
+        model(images)
+        assert model.last_merge_stats.plan_layers == layers
+        assert len(calls) == len(layers)
+        if merge.start_layer:
+            assert 0 not in model.last_merge_stats.tokens_per_layer
+
+
+def test_batch_equals_items(tiny_model, images):
+    lite = LiteVGGT.from_vggt(tiny_model)
+    full = outputs(lite, images)
+    for b in range(images.shape[0]):
+        item = outputs(lite, images[b:b + 1])
+        for k in KEYS:
+            torch.testing.assert_close(full[k][b:b + 1], item[k], rtol=1e-5, atol=1e-5)
+
+
+def test_same_seed_same_result_naive(tiny_model, seq_images):
+    a = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig.naive(seed=3)), seq_images)
+    b = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig.naive(seed=3)), seq_images)
+    c = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig.naive(seed=4)), seq_images)
+    assert_equal(a, b)
+    assert not torch.equal(a["depth"], c["depth"])
+
+
+def test_size_weighted_attention_exact_for_identical_tokens():
+    torch.manual_seed(0)
+    S, T, h, w, C = 4, 5, 4, 6, 32
+    blk = Block(C, 2, qk_norm=True, rope=RotaryEmbedding2D(100.0)).eval()
+    frame = torch.randn(1, 1, T + h * w, C)
+    x = frame.expand(1, S, -1, -1).reshape(1, S * (T + h * w), C)  # every frame a copy of frame 0
+    pos = patch_positions(S, (h, w), T, x.device).reshape(1, -1, 2)
+    cfg = MergeConfig(protect_ratio=0.0)
+    scores = torch.rand(1, S, h, w)
+    plan = plan_mod.match(plan_mod.build_partition(scores, T, cfg), x, cfg)
+    assert plan.num_slots < x.shape[1]
+    with torch.no_grad():
+        ref = blk.attn(x, pos)
+        exact = merged_attention(blk.attn, x, pos, plan, size_weighted=True)
+        plain = merged_attention(blk.attn, x, pos, plan, size_weighted=False)
+    torch.testing.assert_close(exact, ref, rtol=1e-5, atol=1e-5)
+    assert (plain - ref).abs().max() > 1e-3
+
+
+def test_patch_finds_foreign_aggregator_by_structure():
+    class ForeignAggregator(nn.Module):  # not our class: only the structure matches
+        def __init__(self):
+            super().__init__()
+            self.patch_size, self.patch_start_idx = 14, 1
+            self.global_blocks = nn.ModuleList(Block(16, 2, qk_norm=True) for _ in range(2))
+
+        def forward(self, images):
+            B, S = images.shape[:2]
+            x = torch.ones(B, S * (1 + (images.shape[-2] // 14) * (images.shape[-1] // 14)), 16)
+            for blk in self.global_blocks:
+                x = blk(x, None)
+            return x
+
+    class Host(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.agg = ForeignAggregator()
+
+    host = Host()
+    ref = host.agg(torch.rand(1, 3, 3, 28, 28))
+    patch(host, MergeConfig.naive())
+    assert type(host.agg).__name__ == "MergingForeignAggregator"
+    host.agg(torch.rand(1, 3, 3, 28, 28))
+    assert host.agg.last_merge_stats.plan_computations == 2
+    unpatch(host)
+    assert type(host.agg) is ForeignAggregator
+    assert torch.equal(host.agg(torch.rand(1, 3, 3, 28, 28)), ref)
+    with pytest.raises(ValueError, match="aggregator's structure"):
+        patch(nn.Linear(2, 2))
+
+
+def test_merged_model_runs_on_vggt1b_grid_shape():
+    """A VGGT-1B-shaped patch grid (518x392 -> 28x37, odd width) through a narrow model."""
+    cfg = VGGTConfig.tiny(enable_track=False, enable_point=False, img_size=518,
+                          dino=VGGTConfig.tiny().dino.__class__(img_size=518, embed_dim=64, depth=1, num_heads=2))
+    model = LiteVGGT(cfg).eval()
+    out = model(torch.rand(1, 3, 3, 392, 518, generator=torch.Generator().manual_seed(0)))
+    assert out["depth"].shape == (1, 3, 392, 518, 1)
+    assert torch.isfinite(out["depth"]).all()
+    expected = plan_mod.count_kept(3, 5, (28, 37), model.merge_config)
+    stats = model.last_merge_stats
+    kept = stats.tokens_per_layer[0]
+    # the closed form is exact unless a cell is fully protected (random images can have a few)
+    assert kept == stats.total_tokens - stats.plan_stats[0]["num_sources"]
+    assert expected - 10 <= kept <= expected
