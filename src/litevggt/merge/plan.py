@@ -409,25 +409,34 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig) -> Merge
     C = metric.shape[2]
     P = part.tokens_per_frame
     m = F.normalize(metric.to(device), dim=-1)  # [B, N, C]
-    kept_t = m.gather(1, part.kept_idx[..., None].expand(B, K, C)).transpose(1, 2)  # [B, C, K]
-    slot_frame = part.kept_idx // P  # [B, K]
-    allowed_base = part.is_absorber[:, None, :]  # [B, 1, K]
-    first = (slot_frame == 0)[:, None, :]  # [B, 1, K]
+    # Compare sources with absorbers only (not all K slots): absorbers first, stable, padded to the
+    # largest count; only padding and frame_window need a mask, so the default path has none.
+    n_abs = part.is_absorber.sum(1)  # [B]
+    A = int(n_abs.max())
+    abs_slots = torch.sort((~part.is_absorber).to(torch.uint8), dim=1, stable=True).indices[:, :A]  # [B, A]
+    abs_pos = part.kept_idx.gather(1, abs_slots)  # [B, A]
+    abs_t = m.gather(1, abs_pos[..., None].expand(B, A, C)).transpose(1, 2)  # [B, C, A]
+    abs_valid = part.is_absorber.gather(1, abs_slots)  # [B, A]
+    need_mask = bool((n_abs != A).any()) or cfg.frame_window is not None
+    abs_frame = abs_pos // P  # [B, A]
+    first = (abs_frame == 0)[:, None, :]  # [B, 1, A]
 
     M = part.src_idx.shape[1]
-    best = torch.empty(B, M, dtype=torch.long, device=device)  # [B, M]
-    chunk = match_chunk_size(cfg, B, K)
+    best = torch.empty(B, M, dtype=torch.long, device=device)  # [B, M], index into abs_slots
+    chunk = match_chunk_size(cfg, B, A)
     for start in range(0, M, chunk):
         idx = part.src_idx[:, start:start + chunk]  # [B, c]
         c = idx.shape[1]
         feats = m.gather(1, idx[..., None].expand(B, c, C))  # [B, c, C]
-        sim = torch.bmm(feats, kept_t)  # [B, c, K]
-        allowed = allowed_base
-        if cfg.frame_window is not None:
-            near = ((idx // P)[:, :, None] - slot_frame[:, None, :]).abs() <= cfg.frame_window  # [B, c, K]
-            allowed = allowed & (near | first)
-        sim = sim.masked_fill(~allowed, -math.inf)
-        best[:, start:start + c] = sim.argmax(dim=-1)  # first maximum = lowest slot
+        sim = torch.bmm(feats, abs_t)  # [B, c, A]
+        if need_mask:
+            allowed = abs_valid[:, None, :]  # [B, 1, A]
+            if cfg.frame_window is not None:
+                near = ((idx // P)[:, :, None] - abs_frame[:, None, :]).abs() <= cfg.frame_window  # [B, c, A]
+                allowed = allowed & (near | first)
+            sim = sim.masked_fill(~allowed, -math.inf)
+        best[:, start:start + c] = sim.max(dim=-1).indices  # first maximum = lowest slot
+    best = abs_slots.gather(1, best)  # [B, M] slot indices
 
     own = part.slot_of.gather(1, part.src_idx)  # [B, M], the padding entries' own slots
     values = torch.where(part.src_mask, best, own)  # [B, M]

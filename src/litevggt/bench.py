@@ -1,0 +1,409 @@
+"""Benchmark harness for the paper's efficiency study (Table 6 and the latency figures).
+
+All variants run in one process on the same random weights and the same images; peak memory is
+measured per variant in a fresh subprocess on CPU (peak RSS growth during one forward) and with
+``torch.cuda.max_memory_allocated`` on CUDA. Results go to JSON (and a PNG plot if matplotlib is
+installed). Entry points: ``scripts/bench.py`` and ``litevggt bench``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+import torch.nn.functional as F
+
+from .config import CameraHeadConfig, DinoConfig, DPTConfig, VGGTConfig
+from .costs import AGGREGATOR_STAGES, MachineRates, forward_cost
+from .lite import LiteVGGT
+from .merge import MergeConfig
+from .models.vggt import VGGT
+
+logger = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------- presets
+def cpu_preset() -> VGGTConfig:
+    """A narrow 12-layer VGGT for 2-core CPUs: at 112x112 (8x8 patches, P = 69) and a few hundred
+    frames, global attention over S*P tokens dominates as it does for VGGT-1B at 1000 frames on a
+    GPU (attention ~ N^2 C against ~ N C^2 for everything else, so N/C plays the role of 1000 frames)."""
+    C = 64
+    return VGGTConfig(embed_dim=C, depth=12, num_heads=2, intermediate_layer_idx=(2, 5, 8, 11), enable_track=False,
+                      dino=DinoConfig(embed_dim=C, depth=2, num_heads=2),
+                      camera=CameraHeadConfig(trunk_depth=1, num_heads=2),
+                      dpt=DPTConfig(features=16, out_channels=(16, 32, 64, 64)))
+
+
+PRESETS: dict[str, tuple[Callable[[], VGGTConfig], tuple[int, int], tuple[int, ...]]] = {
+    # name: (config, (H, W), default frame counts)
+    "cpu": (cpu_preset, (112, 112), (32, 96, 192)),
+    "tiny": (lambda: VGGTConfig.tiny(enable_track=False), (56, 56), (4, 8)),
+    "vggt-1b": (lambda: VGGTConfig(enable_track=False), (392, 518), (100, 300, 1000)),
+}
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    keep_all_layers: bool = False
+    merge: MergeConfig | None = None
+    fp8: str = "off"
+
+
+def default_variants(fp8: str | None = None) -> list[Variant]:
+    out = [
+        Variant("vggt", keep_all_layers=True),
+        Variant("vggt_star"),
+        Variant("naive", merge=MergeConfig.naive()),
+        Variant("ga_nocache", merge=MergeConfig.every_layer()),
+        Variant("lite", merge=MergeConfig()),
+    ]
+    if fp8:
+        out.append(Variant("lite_fp8", merge=MergeConfig(), fp8=fp8))
+    return out
+
+
+# ---------------------------------------------------------------------------------------- helpers
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def make_images(frames: int, hw: tuple[int, int], seed: int = 0, device: str | torch.device = "cpu") -> torch.Tensor:
+    """Real-looking frames (the synthetic textured room) if available, else smooth seeded patterns."""
+    H, W = hw
+    try:
+        from .data.synthetic import render_scene
+        return render_scene(num_frames=frames, height=H, width=W, seed=seed).images.unsqueeze(0).to(device)
+    except ImportError:
+        g = torch.Generator().manual_seed(seed)
+        y = torch.linspace(0, 1, H).view(1, 1, H, 1)
+        x = torch.linspace(0, 1, W).view(1, 1, 1, W)
+        ph = torch.rand(frames, 3, 1, 1, generator=g) * 6.28
+        img = 0.5 + 0.25 * torch.sin(12 * x + 7 * y + ph) + 0.2 * torch.cos(20 * x * y - ph)
+        return img.clamp(0, 1).unsqueeze(0).to(device)
+
+
+def build_model(cfg: VGGTConfig, seed: int, device: torch.device) -> VGGT:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = VGGT(cfg)
+    return model.to(device).eval()
+
+
+def variant_model(base: VGGT, v: Variant) -> VGGT:
+    model = LiteVGGT.from_vggt(base, merge=v.merge) if v.merge is not None else base
+    if v.fp8 != "off":
+        from .quant import apply_fp8
+        if model is base:
+            model = LiteVGGT.from_vggt(base, merge=MergeConfig.none())
+        apply_fp8(model, v.fp8)
+    return model
+
+
+class StageTimer:
+    """Forward hooks that time the aggregator's stages and the heads (one instrumented run)."""
+
+    def __init__(self, model: VGGT, device: torch.device) -> None:
+        self.device = device
+        self.totals: dict[str, float] = {}
+        self._start: dict[int, float] = {}
+        self._handles = []
+        agg = model.aggregator
+        groups = {"patch_embed": [agg.patch_embed], "frame_attention": list(agg.frame_blocks),
+                  "global_attention": list(agg.global_blocks),
+                  "heads": [m for m in (model.camera_head, model.depth_head, model.point_head, model.track_head)
+                            if m is not None]}
+        for stage, mods in groups.items():
+            for m in mods:
+                self._handles.append(m.register_forward_pre_hook(self._pre))
+                self._handles.append(m.register_forward_hook(self._post(stage)))
+
+    def _pre(self, mod, args):
+        _sync(self.device)
+        self._start[id(mod)] = time.perf_counter()
+
+    def _post(self, stage: str):
+        def hook(mod, args, out):
+            _sync(self.device)
+            self.totals[stage] = self.totals.get(stage, 0.0) + time.perf_counter() - self._start.pop(id(mod))
+        return hook
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+
+def _timed(fn: Callable[[], Any], device: torch.device, warmup: int, repeats: int) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def measure_rates(cfg: VGGTConfig, device: torch.device, dtype: torch.dtype, tokens: int = 8192) -> MachineRates:
+    """Sustained matmul, attention and elementwise rates at the model's width."""
+    C = cfg.embed_dim
+    x = torch.randn(tokens, C, device=device, dtype=dtype)
+    wt = torch.randn(C, 4 * C, device=device, dtype=dtype)
+    t = min(_timed(lambda: x @ wt, device, 2, 5))
+    matmul = 2 * tokens * C * 4 * C / t
+    h = cfg.num_heads
+    L = min(tokens, 4096)
+    q = torch.randn(1, h, L, C // h, device=device, dtype=dtype)
+    t = min(_timed(lambda: F.scaled_dot_product_attention(q, q, q), device, 2, 5))
+    attn = 4 * L * L * C / t
+    big = torch.randn(tokens * 8, C, device=device, dtype=dtype)
+    t = min(_timed(lambda: F.layer_norm(big, (C,)), device, 2, 5))
+    bw = 2 * big.numel() * big.element_size() / t
+    return MachineRates(matmul, attn, bw)
+
+
+# ---------------------------------------------------------------------------------------- memory (subprocess)
+_CHILD = r"""
+import json, resource, sys, torch
+from litevggt.bench import _child_main
+print("RESULT " + json.dumps(_child_main(json.loads(sys.argv[1]))))
+"""
+
+
+def _child_main(args: dict) -> dict:
+    import resource
+
+    torch.set_num_threads(args["threads"])
+    device = torch.device(args["device"])
+    cfg = VGGTConfig.from_dict(args["config"])
+    base = build_model(cfg, args["seed"], device)
+    v = Variant(args["variant"]["name"], args["variant"]["keep_all_layers"],
+                MergeConfig(**args["variant"]["merge"]) if args["variant"]["merge"] else None, args["variant"]["fp8"])
+    model = variant_model(base, v)
+    images = make_images(args["frames"], tuple(args["hw"]), args["seed"], device)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    model(images, keep_all_layers=v.keep_all_layers)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"peak_rss_mib": peak / 1024, "forward_growth_mib": (peak - before) / 1024}
+
+
+def measure_memory_subprocess(cfg: VGGTConfig, v: Variant, frames: int, hw: tuple[int, int], seed: int,
+                              threads: int) -> dict:
+    from dataclasses import asdict
+    payload = {"config": cfg.to_dict(), "variant": {"name": v.name, "keep_all_layers": v.keep_all_layers,
+                                                     "merge": asdict(v.merge) if v.merge else None, "fp8": v.fp8},
+               "frames": frames, "hw": list(hw), "seed": seed, "threads": threads, "device": "cpu"}
+    env = dict(os.environ)
+    src = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(payload)], capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"memory subprocess for {v.name} failed: {proc.stderr.strip().splitlines()[-1:]}")
+    line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+# ---------------------------------------------------------------------------------------- main entry
+def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, variants: list[Variant] | None = None,
+              device: str = "cpu", dtype: str = "float32", warmup: int = 1, repeats: int = 3, seed: int = 0,
+              memory: bool = True, out: str | Path = "benchmarks/bench_cpu.json", plot: bool = True,
+              threads: int | None = None, time_budget_s: float | None = None) -> dict:
+    """Run every variant at every frame count; return (and write) the results.
+
+    Args:
+        preset: ``cpu`` | ``tiny`` | ``vggt-1b``.
+        frames: frame counts (the preset's default if None).
+        dtype: ``float32`` | ``bfloat16`` | ``float16`` (autocast on CUDA; float32 only on CPU).
+        time_budget_s: stop starting new frame counts once this much time has passed.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    make_cfg, hw, default_frames = PRESETS[preset]
+    cfg = make_cfg()
+    frames = tuple(frames or default_frames)
+    dev = torch.device(device)
+    if threads:
+        torch.set_num_threads(threads)
+    variants = variants or default_variants()
+    amp = torch.autocast(dev.type, dtype=getattr(torch, dtype)) if dtype != "float32" else contextlib.nullcontext()
+    base = build_model(cfg, seed, dev)
+    rates = measure_rates(cfg, dev, torch.float32 if dtype == "float32" else getattr(torch, dtype))
+    t_start = time.perf_counter()
+    results: list[dict] = []
+    for S in frames:
+        if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
+            logger.warning("time budget reached; skipping %d frames and beyond", S)
+            break
+        images = make_images(S, hw, seed, dev)
+        for v in variants:
+            try:
+                model = variant_model(base, v)
+            except (ImportError, ValueError) as e:
+                results.append({"frames": S, "variant": v.name, "skipped": str(e)})
+                continue
+            row = _bench_one(model, v, images, dev, amp, warmup, repeats)
+            cost = forward_cost(cfg, S, *hw, merge=v.merge)
+            row.update(frames=S, variant=v.name, tokens_total=cost.tokens_total,
+                       tokens_global=cost.tokens_global if v.merge else cost.tokens_total,
+                       flops={k: c.flops for k, c in cost.stages.items()},
+                       predicted_s={"aggregator": cost.time(rates, AGGREGATOR_STAGES), "forward": cost.time(rates)})
+            if memory:
+                if dev.type == "cpu":
+                    row["memory"] = measure_memory_subprocess(cfg, v, S, hw, seed, torch.get_num_threads())
+                else:
+                    row["memory"] = {"cuda_peak_mib": row.pop("cuda_peak_mib")}
+            results.append(row)
+            logger.info("%4d frames %-11s aggregator %.3fs forward %.3fs", S, v.name, row["aggregator_s"], row["forward_s"])
+            del model
+    record = {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
+                    "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"},
+        "torch": torch.__version__, "dtype": dtype, "preset": preset, "image_hw": list(hw),
+        "config": cfg.to_dict(), "warmup": warmup, "repeats": repeats,
+        "measured_rates": {"matmul_gflops": rates.matmul_flops / 1e9, "attn_gflops": rates.attn_flops / 1e9,
+                           "bandwidth_gbs": rates.bandwidth / 1e9},
+        "results": results,
+        "summary": summarize(results),
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, out)
+    if plot:
+        try:
+            plot_results(record, out.with_suffix(".png"))
+        except ImportError as e:
+            logger.warning("%s; no plot written (pip install 'litevggt[plot]')", e)
+    return record
+
+
+def _bench_one(model: VGGT, v: Variant, images: torch.Tensor, dev: torch.device, amp, warmup: int, repeats: int) -> dict:
+    keep = v.keep_all_layers
+    with torch.inference_mode(), amp:
+        agg_times = _timed(lambda: model.aggregator(images, keep_all_layers=keep), dev, warmup, repeats)
+        if dev.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(dev)
+        fwd_times = _timed(lambda: model(images, keep_all_layers=keep), dev, 0, repeats)
+        peak = torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None
+        timer = StageTimer(model, dev)
+        try:
+            model(images, keep_all_layers=keep)
+        finally:
+            timer.close()
+    stages = dict(timer.totals)
+    stats = getattr(model, "last_merge_stats", None)
+    plan_s = stats.plan_time_s if stats is not None else 0.0
+    stages["merge_plan"] = plan_s
+    stages["global_attention"] = stages.get("global_attention", 0.0) - plan_s
+    row = {"aggregator_s": statistics.median(agg_times), "forward_s": statistics.median(fwd_times),
+           "aggregator_runs_s": agg_times, "forward_runs_s": fwd_times, "stages_s": stages,
+           "plan_computations": stats.plan_computations if stats is not None else 0,
+           "tokens_per_layer": dict(stats.tokens_per_layer) if stats is not None else None}
+    if peak is not None:
+        row["cuda_peak_mib"] = peak
+    return row
+
+
+def summarize(results: list[dict]) -> dict:
+    """Ratios per frame count: LiteVGGT vs VGGT*, measured and predicted, plus the acceptance checks."""
+    out: dict[str, Any] = {}
+    by = {(r["frames"], r["variant"]): r for r in results if "skipped" not in r}
+    for S in sorted({r["frames"] for r in results}):
+        star, lite, nocache = by.get((S, "vggt_star")), by.get((S, "lite")), by.get((S, "ga_nocache"))
+        full = by.get((S, "vggt"))
+        if not (star and lite):
+            continue
+        s: dict[str, Any] = {
+            "speedup_aggregator": star["aggregator_s"] / lite["aggregator_s"],
+            "speedup_forward": star["forward_s"] / lite["forward_s"],
+            "predicted_speedup_aggregator": star["predicted_s"]["aggregator"] / lite["predicted_s"]["aggregator"],
+            "plan_fraction_of_lite_aggregator": lite["stages_s"]["merge_plan"] / lite["aggregator_s"],
+            "kept_fraction": lite["tokens_global"] / lite["tokens_total"],
+        }
+        s["measured_over_predicted"] = s["speedup_aggregator"] / s["predicted_speedup_aggregator"]
+        if nocache:
+            s["cache_saving"] = 1 - lite["aggregator_s"] / nocache["aggregator_s"]
+        if "memory" in star and "memory" in lite:
+            key = "forward_growth_mib" if "forward_growth_mib" in star["memory"] else "cuda_peak_mib"
+            s["memory_lite_over_star"] = lite["memory"][key] / star["memory"][key]
+            if full and "memory" in full:
+                s["memory_full_over_star"] = full["memory"][key] / star["memory"][key]
+        out[str(S)] = s
+    return out
+
+
+def plot_results(record: dict, path: Path) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as e:
+        raise ImportError("plotting needs matplotlib") from e
+    rows = [r for r in record["results"] if "skipped" not in r]
+    names = list(dict.fromkeys(r["variant"] for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for n in names:
+        rs = sorted((r for r in rows if r["variant"] == n), key=lambda r: r["frames"])
+        xs = [r["frames"] for r in rs]
+        axes[0].plot(xs, [r["aggregator_s"] for r in rs], marker="o", label=n)
+        mem = [r.get("memory", {}) for r in rs]
+        key = "forward_growth_mib" if mem and "forward_growth_mib" in mem[0] else "cuda_peak_mib"
+        if all(key in m for m in mem):
+            axes[1].plot(xs, [m[key] for m in mem], marker="o", label=n)
+    axes[0].set(xlabel="frames", ylabel="aggregator time (s)", title=f"time ({record['machine']['device']})",
+                xscale="log", yscale="log")
+    axes[1].set(xlabel="frames", ylabel="peak memory (MiB)", title="memory", xscale="log", yscale="log")
+    for a in axes:
+        a.legend()
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="litevggt bench", description="Speed and memory of VGGT, VGGT*, naive merging, "
+                                 "GA merging with and without the plan cache, and FP8, side by side.")
+    ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    ap.add_argument("--frames", type=int, nargs="+")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--fp8", default=None, help="add a LiteVGGT+FP8 variant with this backend (te|torch|emulate)")
+    ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--threads", type=int)
+    ap.add_argument("--time-budget", type=float, help="seconds after which no new frame count starts")
+    ap.add_argument("--out", default=None, help="JSON path (default benchmarks/bench_<preset>_<device>.json)")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    out = a.out or f"benchmarks/bench_{a.preset}_{torch.device(a.device).type}.json"
+    rec = run_bench(a.preset, a.frames, default_variants(a.fp8), a.device, a.dtype, a.warmup, a.repeats,
+                    memory=not a.no_memory, out=out, threads=a.threads, time_budget_s=a.time_budget)
+    print(json.dumps(rec["summary"], indent=1))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
