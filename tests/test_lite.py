@@ -99,9 +99,9 @@ def test_plan_built_exactly_at_configured_layers(monkeypatch):
     calls = []
     real = plan_mod.match
 
-    def counting(part, metric, mc):
+    def counting(*args, **kwargs):
         calls.append(1)
-        return real(part, metric, mc)
+        return real(*args, **kwargs)
 
     monkeypatch.setattr(plan_mod, "match", counting)
     images = torch.rand(1, 4, 3, 42, 56, generator=torch.Generator().manual_seed(1))
@@ -200,3 +200,13 @@ def test_merged_model_runs_on_vggt1b_grid_shape():
     # the closed form is exact unless a cell is fully protected (random images can have a few)
     assert kept == stats.total_tokens - stats.plan_stats[0]["num_sources"]
     assert expected - 10 <= kept <= expected
+
+
+def test_random_destination_control_keeps_partition(tiny_model, seq_images):
+    cos = LiteVGGT.from_vggt(tiny_model)
+    rnd = LiteVGGT.from_vggt(tiny_model, MergeConfig(matching="random", seed=1))
+    a, b = outputs(cos, seq_images), outputs(rnd, seq_images)
+    assert cos.last_merge_stats.tokens_per_layer == rnd.last_merge_stats.tokens_per_layer
+    assert not torch.equal(a["depth"], b["depth"])
+    with pytest.raises(ValueError, match="matching"):
+        MergeConfig(matching="nearest")

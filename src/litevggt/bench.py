@@ -69,7 +69,7 @@ def default_variants(fp8: str | None = None) -> list[Variant]:
         Variant("ga_nocache", merge=MergeConfig.every_layer()),
         Variant("lite", merge=MergeConfig()),
     ]
-    if fp8:
+    if fp8 and fp8 != "off":
         out.append(Variant("lite_fp8", merge=MergeConfig(), fp8=fp8))
     return out
 
@@ -108,7 +108,9 @@ def variant_model(base: VGGT, v: Variant) -> VGGT:
         from .quant import apply_fp8
         if model is base:
             model = LiteVGGT.from_vggt(base, merge=MergeConfig.none())
-        apply_fp8(model, v.fp8)
+        used = apply_fp8(model, v.fp8)
+        if used == "off":
+            raise ValueError(f"fp8={v.fp8!r} resolved to no FP8 backend on this device")
     return model
 
 
@@ -255,7 +257,14 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
             except (ImportError, ValueError) as e:
                 results.append({"frames": S, "variant": v.name, "skipped": str(e)})
                 continue
-            row = _bench_one(model, v, images, dev, amp, warmup, repeats)
+            try:
+                row = _bench_one(model, v, images, dev, amp, warmup, repeats)
+            except torch.cuda.OutOfMemoryError as e:
+                results.append({"frames": S, "variant": v.name, "skipped": f"out of memory: {str(e).splitlines()[0]}"})
+                logger.warning("%4d frames %-11s out of memory", S, v.name)
+                del model
+                torch.cuda.empty_cache()
+                continue
             cost = forward_cost(cfg, S, *hw, merge=v.merge)
             row.update(frames=S, variant=v.name, tokens_total=cost.tokens_total,
                        tokens_global=cost.tokens_global if v.merge else cost.tokens_total,

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import VGGTConfig
-from .layers import Attention
+from .layers import Attention, RotaryEmbedding2D
 from .merge import MergeConfig
 from .merge import ga as ga_mod
 from .merge import plan as plan_mod
@@ -115,7 +115,7 @@ class MergeContext:
             if self.partition is None or not cfg.uses_scores:  # naive draws new anchors per plan
                 self.partition = plan_mod.build_partition(self.scores, self.num_special, cfg, self.generator,
                                                           shape=(B, self.S, h, w), device=metric.device)
-            self.plan = plan_mod.match(self.partition, metric, cfg)
+            self.plan = plan_mod.match(self.partition, metric, cfg, self.generator)
             self.stats.plan_time_s += time.perf_counter() - t0
             self.stats.plan_layers.append(layer)
             self.stats.plan_stats[layer] = self.plan.stats().as_dict()
@@ -127,20 +127,33 @@ class MergeContext:
 def merged_attention(attn: nn.Module, x: Tensor, pos: Tensor | None, plan: Any, size_weighted: bool) -> Tensor:
     """Global attention over merged tokens, returned unmerged.
 
+    q, k, v are mean-merged after the q/k norms and RoPE; attention and the output projection run
+    on the K merged tokens; the result is copied back to all N positions. With our RoPE (or none),
+    everything stays in the token-major layout of the qkv projection ([B, N, h, d]), so merging
+    needs no transposes; a foreign RoPE falls back to the head-major layout.
+
     Args:
-        attn: an attention module with ``qkv, q_norm, k_norm, rope, proj, num_heads, head_dim``.
+        attn: an attention module with ``qkv, q_norm, k_norm, rope, proj, num_heads``.
         x: [B, N, C] normalised block input; pos: int64 [B, N, 2] or None.
-        plan: the merge plan (slots K <= N per scene).
+        plan: the merge plan (K <= N slots per scene).
     Returns: [B, N, C], equal to ``attn(x, pos)`` when every slot holds one token.
     """
     B, N, C = x.shape
-    q, k, v = Attention.qkv_heads(attn, x, pos)  # each [B, h, N, d]
-    h, d = q.shape[1], q.shape[3]
-    qkv = torch.cat([q, k, v], dim=1).transpose(1, 2).reshape(B, N, 3 * h * d)  # [B, N, 3*h*d]
-    merged = plan_mod.merge(plan, qkv)  # [B, K, 3*h*d]
-    K = merged.shape[1]
-    qm, km, vm = merged.view(B, K, 3 * h, d).transpose(1, 2).split(h, dim=1)  # each [B, h, K, d]
-    bias = plan_mod.attention_bias(plan, q.dtype, size_weighted=size_weighted)  # [B, 1, 1, K] or None
+    h = attn.num_heads
+    d = C // h
+    rope = getattr(attn, "rope", None)
+    if rope is None or pos is None or isinstance(rope, RotaryEmbedding2D):
+        qkv = attn.qkv(x).view(B, N, 3, h, d)  # [B, N, 3, h, d]
+        q, k = attn.q_norm(qkv[:, :, 0]), attn.k_norm(qkv[:, :, 1])  # [B, N, h, d]
+        v = qkv[:, :, 2]
+        if rope is not None and pos is not None:
+            q, k = rope(q, pos, tokens_first=True), rope(k, pos, tokens_first=True)
+        qm, km, vm = (plan_mod.merge(plan, t).transpose(1, 2) for t in (q, k, v))  # each [B, h, K, d]
+    else:  # a foreign RoPE module: use the head-major layout it expects
+        q, k, v = Attention.qkv_heads(attn, x, pos)  # each [B, h, N, d]
+        qm, km, vm = (plan_mod.merge(plan, t.transpose(1, 2)).transpose(1, 2) for t in (q, k, v))
+    K = qm.shape[2]
+    bias = plan_mod.attention_bias(plan, qm.dtype, size_weighted=size_weighted)  # [B, 1, 1, K] or None
     out = F.scaled_dot_product_attention(qm, km, vm, attn_mask=bias)  # [B, h, K, d]
     out = attn.proj(out.transpose(1, 2).reshape(B, K, C))  # [B, K, C]
     return plan_mod.unmerge(plan, out)  # [B, N, C]

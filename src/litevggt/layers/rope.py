@@ -47,11 +47,11 @@ class RotaryEmbedding2D(nn.Module):
         rotated = torch.cat([-x[..., half:], x[..., :half]], dim=-1)
         return x * cos + rotated * sin
 
-    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+    def forward(self, x: Tensor, pos: Tensor, tokens_first: bool = False) -> Tensor:
         """Rotate q or k.
 
         Args:
-            x: [B, heads, L, d] with d divisible by 4.
+            x: [B, heads, L, d] (or [B, L, heads, d] with ``tokens_first``), d divisible by 4.
             pos: int64 [B, L, 2] (row, col).
         """
         d = x.shape[-1]
@@ -63,7 +63,8 @@ class RotaryEmbedding2D(nn.Module):
         out = []
         for a, xa in enumerate((x[..., :axis], x[..., axis:])):
             p = pos[..., a]  # [B, L]
-            cos = nn.functional.embedding(p, cos_t)[:, None]  # [B, 1, L, axis]
-            sin = nn.functional.embedding(p, sin_t)[:, None]
+            cos = nn.functional.embedding(p, cos_t)  # [B, L, axis]
+            sin = nn.functional.embedding(p, sin_t)
+            cos, sin = (cos[:, :, None], sin[:, :, None]) if tokens_first else (cos[:, None], sin[:, None])
             out.append(self._rotate(xa, cos, sin))
         return torch.cat(out, dim=-1)

@@ -60,6 +60,9 @@ class MergeConfig:
         seed: seeds the variance projection and naive's random anchors (explicit generators only).
         match_chunk_size: sources scored per chunk in the similarity search; ``None`` = adaptive
             (a fixed budget of score elements per chunk).
+        matching: ``"cosine"`` (the method: each source goes to its most cosine-similar absorber)
+            or ``"random"`` (a control for fidelity studies: a uniformly random absorber of the
+            same scene, drawn with the context's seeded generator).
         frame_window: experiment beyond the paper: a source may only merge into destinations of
             frames within +-window of its own frame, frame 0 always allowed. ``None`` = all frames.
     """
@@ -78,6 +81,7 @@ class MergeConfig:
     seed: int = 0
     match_chunk_size: int | None = None
     frame_window: int | None = None
+    matching: str = "cosine"
 
     def __post_init__(self) -> None:
         _check(self.method in METHODS,
@@ -119,6 +123,8 @@ class MergeConfig:
         _check(_is_int(self.seed) and self.seed >= 0, f"MergeConfig.seed must be an int >= 0; got {self.seed!r}")
         _check(self.match_chunk_size is None or (_is_int(self.match_chunk_size) and self.match_chunk_size >= 1),
                f"MergeConfig.match_chunk_size must be None (adaptive) or an int >= 1; got {self.match_chunk_size!r}")
+        _check(self.matching in ("cosine", "random"),
+               f"MergeConfig.matching must be 'cosine' or 'random'; got {self.matching!r}")
         _check(self.frame_window is None or (_is_int(self.frame_window) and self.frame_window >= 0),
                f"MergeConfig.frame_window must be None (all frames) or an int >= 0; got {self.frame_window!r}")
 

@@ -382,7 +382,8 @@ def match_chunk_size(cfg: MergeConfig, batch_size: int, num_slots: int) -> int:
     return max(1, MATCH_SCORE_BUDGET // max(1, batch_size * num_slots))
 
 
-def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig) -> MergePlan:
+def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig,
+          generator: torch.Generator | None = None) -> MergePlan:
     """Send every source to its most cosine-similar absorber of the same batch item.
 
     Scores are computed in chunks of sources (`match_chunk_size`) so memory stays bounded, in the
@@ -394,7 +395,8 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig) -> Merge
     Args:
         partition: from `build_partition`.
         metric: [B, N, C] features to compare (e.g. the tokens or keys of the layer).
-        cfg: merge configuration (frame_window, match_chunk_size).
+        cfg: merge configuration (frame_window, match_chunk_size, matching).
+        generator: CPU generator for ``cfg.matching == "random"`` (seeded from ``cfg.seed`` if None).
 
     Returns:
         A `MergePlan`.
@@ -424,18 +426,23 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig) -> Merge
     M = part.src_idx.shape[1]
     best = torch.empty(B, M, dtype=torch.long, device=device)  # [B, M], index into abs_slots
     chunk = match_chunk_size(cfg, B, A)
-    for start in range(0, M, chunk):
-        idx = part.src_idx[:, start:start + chunk]  # [B, c]
-        c = idx.shape[1]
-        feats = m.gather(1, idx[..., None].expand(B, c, C))  # [B, c, C]
-        sim = torch.bmm(feats, abs_t)  # [B, c, A]
-        if need_mask:
-            allowed = abs_valid[:, None, :]  # [B, 1, A]
-            if cfg.frame_window is not None:
-                near = ((idx // P)[:, :, None] - abs_frame[:, None, :]).abs() <= cfg.frame_window  # [B, c, A]
-                allowed = allowed & (near | first)
-            sim = sim.masked_fill(~allowed, -math.inf)
-        best[:, start:start + c] = sim.max(dim=-1).indices  # first maximum = lowest slot
+    if cfg.matching == "random":  # control: a uniformly random absorber of the same item
+        g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
+        u = torch.rand(B, M, generator=g).to(device)  # [B, M]
+        best = (u * n_abs[:, None]).long().clamp_max(n_abs[:, None] - 1)
+    else:
+        for start in range(0, M, chunk):
+            idx = part.src_idx[:, start:start + chunk]  # [B, c]
+            c = idx.shape[1]
+            feats = m.gather(1, idx[..., None].expand(B, c, C))  # [B, c, C]
+            sim = torch.bmm(feats, abs_t)  # [B, c, A]
+            if need_mask:
+                allowed = abs_valid[:, None, :]  # [B, 1, A]
+                if cfg.frame_window is not None:
+                    near = ((idx // P)[:, :, None] - abs_frame[:, None, :]).abs() <= cfg.frame_window  # [B, c, A]
+                    allowed = allowed & (near | first)
+                sim = sim.masked_fill(~allowed, -math.inf)
+            best[:, start:start + c] = sim.max(dim=-1).indices  # first maximum = lowest slot
     best = abs_slots.gather(1, best)  # [B, M] slot indices
 
     own = part.slot_of.gather(1, part.src_idx)  # [B, M], the padding entries' own slots

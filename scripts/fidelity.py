@@ -1,0 +1,96 @@
+#!/usr/bin/env python
+"""How far merged variants move the outputs from vanilla VGGT, on the same random weights and the
+same real-looking images (the synthetic photo-textured room).
+
+Variants: ga (the paper), ga + size_weighted, ga recomputed every layer, naive (FastVGGT-style),
+and a control with random destinations on ga's partition (same kept fraction). For each: relative
+L2 error (||x - x_vanilla|| / ||x_vanilla||) of the aggregator's kept tokens, depth, world points and
+pose encoding; kept-token fraction; where sources go (share into frame 0, cluster sizes); the
+spread over weight seeds. Writes benchmarks/fidelity_cpu.json.
+
+    python scripts/fidelity.py --frames 16 --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from litevggt import LiteVGGT, MergeConfig, VGGT
+from litevggt.bench import cpu_preset, make_images
+from litevggt.testing import randomize_weights
+
+VARIANTS = {
+    "ga": MergeConfig(),
+    "ga_size_weighted": MergeConfig(size_weighted=True),
+    "ga_every_layer": MergeConfig.every_layer(),
+    "naive": MergeConfig.naive(),
+    "naive_size_weighted": MergeConfig.naive(size_weighted=True),
+    "random_destinations": MergeConfig(matching="random"),
+}
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).norm() / b.double().norm())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--size", type=int, nargs=2, default=(112, 140), metavar=("H", "W"))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--out", default="benchmarks/fidelity_cpu.json")
+    a = ap.parse_args()
+    cfg = cpu_preset()
+    images = make_images(a.frames, tuple(a.size), seed=0)
+    rows: dict[str, list[dict]] = {k: [] for k in VARIANTS}
+    for seed in a.seeds:
+        base = randomize_weights(VGGT(cfg), seed).eval()
+        ref = base(images)
+        ref_tokens, _ = base.aggregator(images)
+        for name, merge in VARIANTS.items():
+            lite = LiteVGGT.from_vggt(base, merge=merge.replace(seed=seed))
+            out = lite(images)
+            tokens, _ = lite.aggregator(images)
+            st = lite.last_merge_stats
+            first_plan = st.plan_stats[st.plan_layers[0]]
+            rows[name].append({
+                "seed": seed,
+                "tokens": statistics.mean(rel(t, r) for t, r in zip(tokens, ref_tokens) if t is not None),
+                "depth": rel(out["depth"], ref["depth"]),
+                "world_points": rel(out["world_points"], ref["world_points"]),
+                "pose_enc": rel(out["pose_enc"], ref["pose_enc"]),
+                "kept_fraction": st.kept_fraction(st.plan_layers[0]),
+                "frac_sources_to_first_frame": first_plan["frac_sources_to_first_frame"],
+                "mean_cluster_size": first_plan["mean_cluster_size"],
+                "max_cluster_size": first_plan["max_cluster_size"],
+            })
+    summary = {}
+    for name, rs in rows.items():
+        summary[name] = {k: {"mean": statistics.mean(r[k] for r in rs),
+                             "std": statistics.pstdev(r[k] for r in rs)} for k in rs[0] if k != "seed"}
+    record = {"command": " ".join(["python", *sys.argv]), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+              "machine": platform.platform(), "torch": torch.__version__, "dtype": "float32", "device": "cpu",
+              "model": "cpu preset (12 layers, width 64), weights redrawn by litevggt.testing.randomize_weights",
+              "images": f"{a.frames} frames {a.size[0]}x{a.size[1]} of the synthetic photo-textured room (orbit)",
+              "seeds": a.seeds, "per_seed": rows, "summary": summary}
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(record, indent=1))
+    w = max(map(len, summary))
+    print(f"{'variant':{w}}  kept   tokens  depth   points  pose    ->frame0 cluster(mean/max)")
+    for name, s in summary.items():
+        print(f"{name:{w}}  {s['kept_fraction']['mean']:.3f}  {s['tokens']['mean']:.4f}  {s['depth']['mean']:.4f}  "
+              f"{s['world_points']['mean']:.4f}  {s['pose_enc']['mean']:.4f}  {s['frac_sources_to_first_frame']['mean']:.2f}    "
+              f"{s['mean_cluster_size']['mean']:.1f}/{s['max_cluster_size']['mean']:.0f}")
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# One prepared GPU check for an H100/H200 machine without internet (PyTorch preinstalled):
+# runs the vggt-1b preset on random weights at 518x392 for 100, 300 and 1000 frames (as many as fit
+# in ~8 minutes), every variant including FP8 (auto: Transformer Engine if installed, else torch's
+# scaled matmul on compute capability >= 8.9), and writes the JSON and plot into OUTDIR.
+#
+#   bash scripts/gpu_check.sh OUTDIR [extra args for litevggt.bench]
+set -euo pipefail
+OUT="${1:?usage: scripts/gpu_check.sh OUTDIR}"
+shift || true
+cd "$(dirname "$0")/.."
+mkdir -p "$OUT"
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+python - <<'PY' > "$OUT/env.txt" 2>&1 || true
+import torch, platform
+print(platform.platform()); print("torch", torch.__version__, "cuda", torch.version.cuda)
+if torch.cuda.is_available():
+    print(torch.cuda.get_device_name(0), torch.cuda.get_device_capability(0))
+PY
+cat "$OUT/env.txt"
+# Frame counts start small so that a budget overrun still leaves results; OOM is recorded per variant.
+timeout 480 python -m litevggt.bench --preset vggt-1b --device cuda --dtype bfloat16 \
+  --frames 100 300 1000 --repeats 2 --warmup 1 --fp8 auto --time-budget 300 \
+  --out "$OUT/bench_vggt1b_cuda.json" "$@" 2>&1 | tee "$OUT/bench.log"
