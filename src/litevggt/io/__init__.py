@@ -1,0 +1,36 @@
+"""File exports of VGGT predictions: PLY point clouds, COLMAP text models, cameras JSON, depth maps.
+
+numpy arrays in, files out; every writer is atomic (see :func:`atomic_write`). Conventions are in
+:mod:`litevggt.io.export` (cameras, pixels) and :mod:`litevggt.io.colmap` (COLMAP's half-pixel shift).
+"""
+
+from .colmap import (
+    PIXEL_CENTER_OFFSET,
+    ColmapCamera,
+    ColmapImage,
+    ColmapModel,
+    ColmapPoints3D,
+    ColmapTracks,
+    read_colmap_model,
+    read_colmap_text,
+    write_colmap_model,
+    write_colmap_text,
+)
+from .export import (
+    atomic_write,
+    points_from_depth,
+    read_cameras_json,
+    read_depth_preview,
+    unique_stems,
+    write_cameras_json,
+    write_depth,
+)
+from .ply import read_ply, read_ply_vertices, write_ply
+
+__all__ = [
+    "atomic_write", "unique_stems",
+    "write_ply", "read_ply", "read_ply_vertices",
+    "write_colmap_text", "read_colmap_text", "write_colmap_model", "read_colmap_model",
+    "ColmapCamera", "ColmapImage", "ColmapPoints3D", "ColmapTracks", "ColmapModel", "PIXEL_CENTER_OFFSET",
+    "write_cameras_json", "read_cameras_json", "write_depth", "read_depth_preview", "points_from_depth",
+]

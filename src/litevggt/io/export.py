@@ -1,0 +1,472 @@
+"""Exports of VGGT predictions: cameras JSON, depth maps, world point clouds; the atomic-write helper.
+
+Conventions (shared by every writer in :mod:`litevggt.io`):
+
+- Extrinsics are **camera-from-world** ``[R | t]`` (``X_cam = R X_world + t``) in OpenCV camera axes
+  (x right, y down, z forward), ``[S, 3, 4]`` (a ``[S, 4, 4]`` input is accepted too).
+- Intrinsics are pinhole ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, ``[S, 3, 3]``, in pixels, with
+  **pixel centres at integer coordinates** (pixel ``u`` is at ``u``), as VGGT and
+  :mod:`litevggt.utils.geometry` use them. Only the COLMAP files shift this by half a pixel
+  (see :mod:`litevggt.io.colmap`).
+- Every file is written atomically (:func:`atomic_write`): a crash leaves either the previous file or
+  none, never a truncated file under the final name.
+- Inputs are numpy arrays; torch tensors on any device are accepted too and copied to numpy
+  (duck-typed on ``.detach()`` / ``.cpu()``; float16/bfloat16 become float32).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import uuid
+from pathlib import Path, PurePosixPath
+from typing import IO, Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+
+import cv2
+import numpy as np
+
+from ..utils.geometry import closed_form_inverse_se3, unproject_depth_map_to_point_map
+
+logger = logging.getLogger(__name__)
+
+PathLike = Union[str, os.PathLike]
+
+__all__ = [
+    "atomic_write",
+    "unique_stems",
+    "write_cameras_json",
+    "read_cameras_json",
+    "write_depth",
+    "read_depth_preview",
+    "points_from_depth",
+]
+
+# A valid depth pixel is stored as 1..65535 in the preview PNG; 0 marks an invalid pixel.
+_PNG_INVALID = 0
+_PNG_LEVELS = 65534  # number of steps between the first (1) and the last (65535) valid value
+
+
+# ------------------------------------------------------------------------------------------------
+# shared helpers (also used by ply.py and colmap.py)
+# ------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def atomic_write(path: PathLike, mode: str = "w", *, fsync: bool = False, encoding: str = "utf-8") -> Iterator[IO]:
+    """Open a temporary file next to ``path``; on a clean exit move it onto ``path`` in one step.
+
+    The temporary file is ``<path>.tmp-<pid>-<random>`` in the same folder (so ``os.replace`` is an
+    atomic rename on the same file system). If the body raises, the temporary file is closed and
+    removed and the exception propagates; an existing file at ``path`` is left untouched.
+
+    Args:
+        path: final file name; its folder must exist.
+        mode: ``"w"`` (text, UTF-8, ``"\\n"`` line ends on every platform) or ``"wb"``.
+        fsync: flush the data to disk before the rename (slower; only matters for power loss).
+        encoding: text encoding for ``mode="w"``.
+
+    Yields:
+        The open temporary file object.
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"mode must be 'w' or 'wb'; got {mode!r}")
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    kwargs: Dict[str, Any] = {} if mode == "wb" else {"encoding": encoding, "newline": "\n"}
+    f = open(tmp, mode.replace("w", "x"), **kwargs)
+    try:
+        yield f
+        f.flush()
+        if fsync:
+            os.fsync(f.fileno())
+        f.close()
+        os.replace(tmp, path)
+    except BaseException:
+        f.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _to_numpy(x: Any, name: str) -> np.ndarray:
+    """numpy view/copy of an array-like; torch tensors (any device, bf16/fp16 upcast) are duck-typed."""
+    if x is None:
+        raise TypeError(f"{name} must be an array; got None")
+    if hasattr(x, "detach") and hasattr(x, "cpu"):
+        t = x.detach().cpu()
+        if t.is_floating_point() and t.element_size() < 4:
+            t = t.float()
+        return t.numpy()
+    return np.asarray(x)
+
+
+def _check_names(names: Sequence[str], S: int, arg: str = "names") -> List[str]:
+    if isinstance(names, (str, bytes)):
+        raise TypeError(f"{arg} must be a sequence of {S} strings; got a single string {names!r}")
+    names = list(names)
+    if len(names) != S or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{arg} must be {S} strings (one per frame); got {len(names)} items: {names[:4]!r}...")
+    return names
+
+
+def _squeeze_maps(x: Any, name: str, S: Optional[int] = None) -> np.ndarray:
+    """``[S, H, W]`` or ``[S, H, W, 1]`` -> ``[S, H, W]``."""
+    a = _to_numpy(x, name)
+    if a.ndim == 4 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 3 or (S is not None and a.shape[0] != S):
+        want = "[S, H, W] or [S, H, W, 1]" + ("" if S is None else f" with S = {S}")
+        raise ValueError(f"{name} must be {want}; got {tuple(a.shape)}")
+    return a
+
+
+def _check_cameras(extrinsics: Any, intrinsics: Any, S: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Validate ``extrinsics [S, 3|4, 4]`` and ``intrinsics [S, 3, 3]``; returns float64 ``[S, 3, 4]``, ``[S, 3, 3]``."""
+    E = _to_numpy(extrinsics, "extrinsics")
+    K = _to_numpy(intrinsics, "intrinsics")
+    if E.ndim != 3 or E.shape[1:] not in ((3, 4), (4, 4)) or (S is not None and E.shape[0] != S):
+        raise ValueError(
+            f"extrinsics must be [S, 3, 4] (or [S, 4, 4]) camera-from-world"
+            f"{'' if S is None else f' with S = {S}'}; got {tuple(E.shape)}"
+        )
+    if K.ndim != 3 or K.shape[1:] != (3, 3) or K.shape[0] != E.shape[0]:
+        raise ValueError(f"intrinsics must be [S, 3, 3] with S = {E.shape[0]}; got {tuple(K.shape)}")
+    E = E[:, :3, :].astype(np.float64)
+    K = K.astype(np.float64)
+    if not (np.isfinite(E).all() and np.isfinite(K).all()):
+        raise ValueError("extrinsics and intrinsics must be finite")
+    return E, K
+
+
+def _image_sizes(image_size_hw: Any, S: int) -> np.ndarray:
+    """``(H, W)`` for all frames or ``[S, 2]`` per frame -> int64 ``[S, 2]`` as ``(H, W)``."""
+    a = np.asarray(image_size_hw)
+    if a.shape == (2,):
+        a = np.broadcast_to(a, (S, 2))
+    if a.shape != (S, 2) or not np.issubdtype(a.dtype, np.number) or not (a > 0).all() or (a != np.round(a)).any():
+        raise ValueError(
+            f"image_size_hw must be (H, W) or [S, 2] per-frame (H, W) positive integers with S = {S}; "
+            f"got {np.asarray(image_size_hw).tolist()!r}"
+        )
+    return a.astype(np.int64)
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def unique_stems(names: Sequence[str]) -> List[str]:
+    """File-name-safe, unique stems for image names (one per name, order kept).
+
+    The stem is the last path component without its extension (``"a/b/img.01.png" -> "img.01"``, both
+    ``/`` and ``\\`` separate folders); characters other than ``A-Z a-z 0-9 . _ -`` become ``_``; an
+    empty result becomes ``"frame"``. Stems are unique case-insensitively (so they are safe on macOS
+    and Windows file systems): a repeated stem gets ``_1``, ``_2``, ... (the first keeps its stem).
+
+    Args:
+        names: image names or paths.
+
+    Returns:
+        A list of ``len(names)`` distinct stems.
+    """
+    if isinstance(names, (str, bytes)):
+        raise TypeError(f"names must be a sequence of strings; got a single string {names!r}")
+    stems: List[str] = []
+    used: set = set()
+    for name in names:  # one per frame, not per point
+        stem = PurePosixPath(str(name).replace("\\", "/")).stem
+        stem = _UNSAFE.sub("_", stem).strip("._") or "frame"
+        candidate, k = stem, 0
+        while candidate.lower() in used:
+            k += 1
+            candidate = f"{stem}_{k}"
+        used.add(candidate.lower())
+        stems.append(candidate)
+    return stems
+
+
+# ------------------------------------------------------------------------------------------------
+# cameras JSON
+# ------------------------------------------------------------------------------------------------
+def write_cameras_json(
+    path: PathLike,
+    extrinsics: Any,
+    intrinsics: Any,
+    names: Sequence[str],
+    image_size_hw: Any,
+) -> None:
+    """Write all cameras to one JSON file.
+
+    Layout: ``{"convention": {...}, "frames": [{"name", "width", "height", "intrinsics" (3x3),
+    "camera_from_world" (4x4), "world_from_camera" (4x4)}, ...]}``; the numbers are written with
+    Python's shortest round-trip ``repr``, so :func:`read_cameras_json` gives them back exactly.
+
+    Args:
+        path: output file (its folder is created).
+        extrinsics: ``[S, 3, 4]`` (or ``[S, 4, 4]``) camera-from-world, OpenCV axes.
+        intrinsics: ``[S, 3, 3]``, pixel centres at integer coordinates.
+        names: ``S`` image names, written as given.
+        image_size_hw: ``(H, W)`` for all frames or ``[S, 2]`` per frame.
+    """
+    E, K = _check_cameras(extrinsics, intrinsics)
+    S = E.shape[0]
+    names = _check_names(names, S)
+    hw = _image_sizes(image_size_hw, S)
+    cam_from_world = np.zeros((S, 4, 4))
+    cam_from_world[:, :3, :] = E
+    cam_from_world[:, 3, 3] = 1.0
+    world_from_cam = closed_form_inverse_se3(E)  # [S, 4, 4] float64
+    doc = {
+        "convention": {
+            "camera_from_world": "X_cam = R @ X_world + t; OpenCV camera axes (x right, y down, z forward)",
+            "intrinsics": "pinhole K in pixels; pixel centres at integer coordinates (pixel u is at u)",
+        },
+        "frames": [
+            {
+                "name": names[i],
+                "width": int(hw[i, 1]),
+                "height": int(hw[i, 0]),
+                "intrinsics": K[i].tolist(),
+                "camera_from_world": cam_from_world[i].tolist(),
+                "world_from_camera": world_from_cam[i].tolist(),
+            }
+            for i in range(S)  # per frame
+        ],
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path, "w") as f:
+        json.dump(doc, f, indent=1)
+        f.write("\n")
+    logger.debug("wrote %d cameras to %s", S, path)
+
+
+def read_cameras_json(path: PathLike) -> Dict[str, Any]:
+    """Read a file written by :func:`write_cameras_json`.
+
+    Returns:
+        ``{"names": list[str], "intrinsics": [S, 3, 3], "camera_from_world": [S, 4, 4],
+        "world_from_camera": [S, 4, 4], "image_size_hw": int64 [S, 2]}`` (float64 arrays).
+    """
+    with open(path, encoding="utf-8") as f:
+        doc = json.load(f)
+    try:
+        frames = doc["frames"]
+        return {
+            "names": [fr["name"] for fr in frames],
+            "intrinsics": np.array([fr["intrinsics"] for fr in frames], dtype=np.float64).reshape(-1, 3, 3),
+            "camera_from_world": np.array([fr["camera_from_world"] for fr in frames], dtype=np.float64).reshape(-1, 4, 4),
+            "world_from_camera": np.array([fr["world_from_camera"] for fr in frames], dtype=np.float64).reshape(-1, 4, 4),
+            "image_size_hw": np.array([[fr["height"], fr["width"]] for fr in frames], dtype=np.int64).reshape(-1, 2),
+        }
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path} is not a cameras file written by write_cameras_json: {e!r}") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# depth maps
+# ------------------------------------------------------------------------------------------------
+def _depth_preview(d: np.ndarray) -> Tuple[np.ndarray, Optional[float], Optional[float]]:
+    """``d [H, W]`` -> (uint16 PNG image, min, max); valid pixels -> 1..65535, invalid -> 0."""
+    valid = np.isfinite(d) & (d > 0)
+    png = np.zeros(d.shape, dtype=np.uint16)
+    if not valid.any():
+        return png, None, None
+    lo, hi = float(d[valid].min()), float(d[valid].max())
+    scale = _PNG_LEVELS / (hi - lo) if hi > lo else 0.0
+    png[valid] = 1 + np.rint((d[valid].astype(np.float64) - lo) * scale).astype(np.uint16)
+    return png, lo, hi
+
+
+def write_depth(
+    folder: PathLike,
+    names: Sequence[str],
+    depth: Any,
+    conf: Any = None,
+) -> List[str]:
+    """Write per-frame depth maps (and confidences) under ``folder``.
+
+    Files, with ``STEM`` from :func:`unique_stems` of ``names``:
+
+    - ``depth/STEM.npy``: float32 ``[H, W]`` depth, as predicted.
+    - ``depth/STEM.png``: 16-bit preview. Pixels with a finite depth ``> 0`` map linearly from the
+      frame's ``[depth_min, depth_max]`` to ``1..65535``; ``0`` marks invalid pixels.
+    - ``depth/STEM.json``: the preview's scale: ``{"image_name", "depth_min", "depth_max", ...}``;
+      decode with ``depth = depth_min + (png - 1) / 65534 * (depth_max - depth_min)`` for ``png >= 1``
+      (:func:`read_depth_preview` does it).
+    - ``conf/STEM.npy``: float32 ``[H, W]`` confidence, if ``conf`` is given.
+
+    Args:
+        folder: output root (created if missing).
+        names: ``S`` image names.
+        depth: ``[S, H, W]`` or ``[S, H, W, 1]``.
+        conf: ``[S, H, W]`` or ``[S, H, W, 1]``, or None.
+
+    Returns:
+        The ``S`` stems used.
+    """
+    d_all = _squeeze_maps(depth, "depth")
+    S = d_all.shape[0]
+    names = _check_names(names, S)
+    c_all = None
+    if conf is not None:
+        c_all = _squeeze_maps(conf, "conf", S)
+        if c_all.shape != d_all.shape:
+            raise ValueError(f"conf must have depth's shape {tuple(d_all.shape)}; got {tuple(c_all.shape)}")
+    stems = unique_stems(names)
+    root = Path(folder)
+    (root / "depth").mkdir(parents=True, exist_ok=True)
+    if c_all is not None:
+        (root / "conf").mkdir(parents=True, exist_ok=True)
+
+    for i, stem in enumerate(stems):  # per frame
+        d = d_all[i].astype(np.float32)
+        with atomic_write(root / "depth" / f"{stem}.npy", "wb") as f:
+            np.save(f, d)
+        png, lo, hi = _depth_preview(d)
+        ok, buf = cv2.imencode(".png", png)
+        if not ok:
+            raise RuntimeError(f"cv2.imencode failed for the depth preview of {names[i]!r}")
+        with atomic_write(root / "depth" / f"{stem}.png", "wb") as f:
+            f.write(buf.tobytes())
+        meta = {
+            "image_name": names[i],
+            "png": f"{stem}.png",
+            "npy": f"{stem}.npy",
+            "depth_min": lo,
+            "depth_max": hi,
+            "invalid_value": _PNG_INVALID,
+            "decode": "depth = depth_min + (png - 1) / 65534 * (depth_max - depth_min) where png >= 1; "
+            "png == 0 marks pixels whose depth was not finite or <= 0",
+        }
+        with atomic_write(root / "depth" / f"{stem}.json", "w") as f:
+            json.dump(meta, f, indent=1)
+            f.write("\n")
+        if c_all is not None:
+            with atomic_write(root / "conf" / f"{stem}.npy", "wb") as f:
+                np.save(f, c_all[i].astype(np.float32))
+    logger.debug("wrote %d depth maps under %s", S, root)
+    return stems
+
+
+def read_depth_preview(png_path: PathLike) -> np.ndarray:
+    """Decode a preview PNG written by :func:`write_depth` with its JSON sidecar.
+
+    Returns:
+        float32 ``[H, W]`` depth quantised to 65534 levels per frame; NaN where the pixel was invalid.
+    """
+    png_path = Path(png_path)
+    png = cv2.imread(str(png_path), cv2.IMREAD_UNCHANGED)
+    if png is None or png.dtype != np.uint16 or png.ndim != 2:
+        raise ValueError(f"{png_path} is not a single-channel 16-bit PNG")
+    with open(png_path.with_suffix(".json"), encoding="utf-8") as f:
+        meta = json.load(f)
+    out = np.full(png.shape, np.nan, dtype=np.float32)
+    valid = png != _PNG_INVALID
+    if meta["depth_min"] is not None:
+        lo, hi = float(meta["depth_min"]), float(meta["depth_max"])
+        out[valid] = lo + (png[valid].astype(np.float64) - 1) / _PNG_LEVELS * (hi - lo)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# point clouds
+# ------------------------------------------------------------------------------------------------
+def _colors_uint8(x: np.ndarray, name: str) -> np.ndarray:
+    """uint8 as is; other integers checked to lie in 0..255; floats in [0, 1] -> round(255 c)."""
+    if x.dtype == np.uint8:
+        return x
+    if np.issubdtype(x.dtype, np.integer):
+        if x.size and (x.min() < 0 or x.max() > 255):
+            raise ValueError(f"{name}: integer colours must lie in 0..255; got range [{x.min()}, {x.max()}]")
+        return x.astype(np.uint8)
+    if np.issubdtype(x.dtype, np.floating):
+        bad = ~np.isfinite(x) | (x < 0) | (x > 1)
+        if bad.any():
+            raise ValueError(
+                f"{name}: float colours must be finite and in [0, 1]; {int(bad.sum())} values are not"
+            )
+        return np.rint(x * 255.0).astype(np.uint8)
+    raise TypeError(f"{name} must be uint8 or float in [0, 1]; got dtype {x.dtype}")
+
+
+def _images_hwc(images: Any, S: int, H: int, W: int) -> np.ndarray:
+    """``[S, 3, H, W]`` or ``[S, H, W, 3]`` -> ``[S, H, W, 3]`` (a view, no conversion)."""
+    a = _to_numpy(images, "images")
+    if a.ndim == 4 and a.shape == (S, H, W, 3):
+        return a
+    if a.ndim == 4 and a.shape == (S, 3, H, W):
+        return a.transpose(0, 2, 3, 1)  # [S, H, W, 3]
+    raise ValueError(f"images must be [S, 3, H, W] or [S, H, W, 3] with (S, H, W) = {(S, H, W)}; got {tuple(a.shape)}")
+
+
+def points_from_depth(
+    depth: Any,
+    extrinsics: Any,
+    intrinsics: Any,
+    images: Any = None,
+    conf: Any = None,
+    conf_threshold: float = 0.0,
+    max_points: Optional[int] = None,
+    generator: Optional[np.random.Generator] = None,
+) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """World point cloud (with colours) from depth maps and cameras, vectorised over all pixels.
+
+    ``x = (u - cx) z / fx``, ``y = (v - cy) z / fy`` with integer pixel indices ``u, v``, then
+    ``X_world = R^T (X_cam - t)`` (via :func:`litevggt.utils.geometry.unproject_depth_map_to_point_map`).
+
+    Selection, in this order:
+
+    1. pixels whose depth is not finite or ``<= 0`` (and, with ``conf``, whose confidence is not finite)
+       are dropped;
+    2. ``conf_threshold = P`` drops the lowest ``P`` percent of the remaining pixels' confidences
+       (kept: ``conf >= np.percentile(conf, P)`` over those pixels, all frames together, as VGGT's demo);
+    3. ``max_points`` keeps a uniform random subset without replacement, in pixel order.
+
+    Args:
+        depth: ``[S, H, W]`` or ``[S, H, W, 1]``.
+        extrinsics: ``[S, 3, 4]`` (or ``[S, 4, 4]``) camera-from-world.
+        intrinsics: ``[S, 3, 3]``, zero skew, pixel centres at integer coordinates.
+        images: ``[S, 3, H, W]`` or ``[S, H, W, 3]``, uint8 or float in ``[0, 1]``; None for no colours.
+        conf: ``[S, H, W]`` or ``[S, H, W, 1]`` confidence, or None.
+        conf_threshold: percentile ``P`` in ``[0, 100)``; 0 keeps every valid pixel. Needs ``conf`` when > 0.
+        max_points: cap on the number of points, or None for no cap.
+        generator: numpy Generator for the subsample; None uses ``np.random.default_rng(0)`` (so the
+            result is reproducible by default).
+
+    Returns:
+        ``(points float32 [M, 3], colors uint8 [M, 3] or None)``.
+    """
+    d = _squeeze_maps(depth, "depth")
+    S, H, W = d.shape
+    E, K = _check_cameras(extrinsics, intrinsics, S)
+    if not (0.0 <= float(conf_threshold) < 100.0):
+        raise ValueError(f"conf_threshold must be a percentile in [0, 100); got {conf_threshold!r}")
+    if conf_threshold > 0 and conf is None:
+        raise ValueError("conf_threshold > 0 needs conf")
+    if max_points is not None and (isinstance(max_points, bool) or int(max_points) != max_points or max_points < 1):
+        raise ValueError(f"max_points must be a positive integer or None; got {max_points!r}")
+
+    world = unproject_depth_map_to_point_map(d, E, K)  # [S, H, W, 3] float64
+    valid = np.isfinite(d) & (d > 0) & np.isfinite(world).all(-1)  # [S, H, W]
+    if conf is not None:
+        c = _squeeze_maps(conf, "conf", S)
+        if c.shape != d.shape:
+            raise ValueError(f"conf must have depth's shape {tuple(d.shape)}; got {tuple(c.shape)}")
+        valid &= np.isfinite(c)
+        if conf_threshold > 0 and valid.any():
+            threshold = np.percentile(c[valid], conf_threshold)
+            valid &= c >= threshold
+
+    idx = np.flatnonzero(valid)  # [M] into S*H*W
+    if max_points is not None and idx.size > max_points:
+        rng = np.random.default_rng(0) if generator is None else generator
+        idx = np.sort(rng.choice(idx, size=int(max_points), replace=False))
+    points = world.reshape(-1, 3)[idx].astype(np.float32)  # [M, 3]
+    colors = None
+    if images is not None:
+        img = _images_hwc(images, S, H, W)  # [S, H, W, 3], possibly a transposed view
+        s, v, u = np.unravel_index(idx, (S, H, W))
+        colors = _colors_uint8(img[s, v, u], "images")  # [M, 3]
+    logger.debug("points_from_depth: kept %d of %d pixels", idx.size, d.size)
+    return points, colors
