@@ -5,6 +5,7 @@ from .config import CameraHeadConfig, DinoConfig, DPTConfig, TrackHeadConfig, VG
 from .models.aggregator import Aggregator
 from .models.vggt import VGGT, autocast_for
 from .merge import MergeConfig
+from .quant import apply_fp8, available_backends, remove_fp8
 from .lite import LiteAggregator, LiteVGGT, MergeReport, is_patched, merging_disabled, patch, set_merge_config, unpatch
 
 __version__ = "0.1.0"
@@ -12,5 +13,5 @@ __version__ = "0.1.0"
 __all__ = [
     "VGGT", "VGGTConfig", "DinoConfig", "CameraHeadConfig", "DPTConfig", "TrackHeadConfig", "Aggregator",
     "CheckpointError", "autocast_for", "__version__", "MergeConfig", "LiteAggregator", "LiteVGGT", "MergeReport",
-    "patch", "unpatch", "merging_disabled", "is_patched", "set_merge_config",
+    "apply_fp8", "available_backends", "remove_fp8", "patch", "unpatch", "merging_disabled", "is_patched", "set_merge_config",
 ]

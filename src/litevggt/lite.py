@@ -349,7 +349,8 @@ class LiteVGGT(VGGT):
 
     @classmethod
     def from_vggt(cls, source: VGGT | str | os.PathLike | Mapping[str, Tensor], merge: MergeConfig | None = None,
-                  config: VGGTConfig | None = None, strict: bool = True) -> "LiteVGGT":
+                  config: VGGTConfig | None = None, strict: bool = True, device: str | torch.device | None = None,
+                  fp8: str | None = None) -> "LiteVGGT":
         """Build a LiteVGGT.
 
         Args:
@@ -357,7 +358,12 @@ class LiteVGGT(VGGT):
                 left unpatched), a checkpoint path / Hugging Face repo id, or a state dict.
             merge: the merge configuration (the paper's method by default).
             config: the architecture for a path or state dict of a non-default model.
+            device: move the model there.
+            fp8: FP8 backend (``"auto" | "te" | "torch" | "emulate" | "off"``); None means
+                ``"auto"`` on CUDA, ``"off"`` elsewhere. Only the aggregator is quantized.
         """
+        from .models.vggt import finalize
+
         if isinstance(source, VGGT):
             if config is not None and config != source.config:
                 raise ValueError("config differs from the given model's config; omit it when passing a VGGT")
@@ -365,12 +371,12 @@ class LiteVGGT(VGGT):
                 lite = cls(source.config, merge)
             _share_tensors(lite, source)
             lite.train(source.training)
-            return lite
+            return finalize(lite, device, fp8)
         from .checkpoint import load_into
 
         lite = cls(config, merge)
         load_into(lite, source, strict=strict)
-        return lite
+        return finalize(lite, device, fp8)
 
 
 def _share_tensors(dst: nn.Module, src: nn.Module) -> None:

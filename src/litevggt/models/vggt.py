@@ -119,7 +119,8 @@ class VGGT(nn.Module):
     # ------------------------------------------------------------------ loading
     @classmethod
     def from_pretrained(cls, source: str | os.PathLike | Mapping[str, Tensor], config: VGGTConfig | None = None,
-                        strict: bool = True, map_location: str | torch.device = "cpu", **kwargs: Any) -> "VGGT":
+                        strict: bool = True, map_location: str | torch.device = "cpu",
+                        device: str | torch.device | None = None, fp8: str | None = None, **kwargs: Any) -> "VGGT":
         """Build a model and load weights strictly.
 
         Args:
@@ -129,12 +130,28 @@ class VGGT(nn.Module):
             config: architecture; VGGT-1B by default.
             strict: refuse missing or unexpected keys (the default). With ``strict=False`` the
                 incompatible keys are logged by name, never ignored silently.
+            device: move the model there after loading.
+            fp8: ``"auto" | "te" | "torch" | "emulate" | "off"`` (see :mod:`litevggt.quant`);
+                None means ``"auto"`` on CUDA and ``"off"`` elsewhere.
         """
         from ..checkpoint import load_into
 
         model = cls(config, **kwargs) if kwargs else cls(config)
         load_into(model, source, strict=strict, map_location=map_location)
-        return model
+        return finalize(model, device, fp8)
+
+
+def finalize(model: nn.Module, device: str | torch.device | None, fp8: str | None) -> nn.Module:
+    """Move to `device` and apply the FP8 switch (None: "auto" on CUDA, "off" elsewhere)."""
+    if device is not None:
+        model = model.to(device)
+    dev = next(model.parameters()).device
+    if fp8 is None:
+        fp8 = "auto" if dev.type == "cuda" else "off"
+    if fp8 != "off":
+        from ..quant import apply_fp8
+        apply_fp8(model, fp8)
+    return model
 
 
 def _as_float(tokens: list[Tensor | None]) -> list[Tensor | None]:
