@@ -210,7 +210,8 @@ def reconstruct(args: argparse.Namespace) -> dict:
     timing["inference_s"] = time.perf_counter() - t0
     stats = model.last_merge_stats
     t0 = time.perf_counter()
-    extr, intr = pose_encoding_to_extri_intri(pred["pose_enc"].float(), (H, W))
+    # float64 so that the rotations are orthonormal to ~1e-15 (COLMAP stores quaternions)
+    extr, intr = pose_encoding_to_extri_intri(pred["pose_enc"].double().cpu(), (H, W))
     result = {
         "images": images.permute(0, 2, 3, 1).numpy(),  # [S, H, W, 3]
         "extrinsics": extr[0].cpu().double().numpy(), "intrinsics": intr[0].cpu().double().numpy(),
@@ -275,7 +276,7 @@ def write_outputs(out: Path, r: dict, names: list[str], hw: tuple[int, int], con
     write_ply(out / "points.ply", pts, cols)
     write_colmap_model(out / "sparse" / "0", r["extrinsics"], r["intrinsics"], hw, names, pts, cols)
     write_cameras_json(out / "cameras.json", r["extrinsics"], r["intrinsics"], names, hw)
-    write_depth(out / "depth", names, r["depth"], r["depth_conf"])
+    write_depth(out, names, r["depth"], r["depth_conf"])  # depth/NAME.npy + .png, conf/NAME.npy
 
 
 # ---------------------------------------------------------------------------------------- demo / info

@@ -1,0 +1,139 @@
+"""The command line end to end on a generated scene, and its handling of bad inputs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from litevggt.cli import main
+from litevggt.io import read_cameras_json, read_colmap_model, read_ply
+
+RES = 140  # small width (multiple of 14) so the tiny model runs in a second
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    from litevggt.data.synthetic import render_scene, write_image_folder
+    d = tmp_path_factory.mktemp("scene")
+    write_image_folder(render_scene(num_frames=4, height=112, width=140, seed=0), d)
+    return d
+
+
+def run(args, capsys):
+    code = main(args)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def test_reconstruct_writes_all_outputs(scene_dir, tmp_path, capsys):
+    out = tmp_path / "rec"
+    code, _, err = run(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny",
+                        "--resolution", str(RES), "--conf-threshold", "20"], capsys)
+    assert code == 0, err
+    for rel in ("points.ply", "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt",
+                "cameras.json", "summary.json"):
+        assert (out / rel).is_file(), rel
+    names = sorted(p.name for p in scene_dir.iterdir() if p.suffix in (".png", ".jpg"))
+    assert sorted((out / "depth").glob("*.npy")) and len(list((out / "depth").glob("*.npy"))) == len(names)
+    png = cv2.imread(str(next((out / "depth").glob("*.png"))), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16
+    pts, cols = read_ply(out / "points.ply")
+    assert pts.shape[1] == 3 and cols.shape == pts.shape and len(pts) > 0
+    plyfile = pytest.importorskip("plyfile", reason="plyfile cross-check of the PLY writer")
+    v = plyfile.PlyData.read(str(out / "points.ply"))["vertex"]
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), pts)
+    cams = read_cameras_json(out / "cameras.json")
+    model = read_colmap_model(out / "sparse" / "0")
+    np.testing.assert_allclose(model.extrinsics, cams["camera_from_world"][:, :3], atol=1e-9)
+    np.testing.assert_allclose(model.intrinsics, cams["intrinsics"], atol=1e-9)
+    np.testing.assert_allclose(cams["world_from_camera"] @ cams["camera_from_world"], np.broadcast_to(np.eye(4), (4, 4, 4)), atol=1e-9)
+    assert cams["names"] == model.names == names
+    assert len(model.points) == len(pts)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["input"]["frames"] == len(names)
+    assert summary["model"]["random_weights"] is True
+    assert summary["merge"]["method"] == "ga"
+    assert summary["tokens"]["plan_computations"] >= 1
+    assert {"load_s", "inference_s", "export_s"} <= set(summary["timing_s"])
+
+
+def test_existing_output_not_overwritten(scene_dir, tmp_path, capsys):
+    out = tmp_path / "taken"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep me")
+    code, _, err = run(["reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny", "--resolution", str(RES)], capsys)
+    assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["mine.txt"]
+    assert (out / "mine.txt").read_text() == "keep me"
+
+
+def _bad_case(kind, tmp_path, scene_dir):
+    d = tmp_path / kind
+    d.mkdir()
+    if kind == "empty":
+        return d, []
+    if kind == "corrupt":
+        for p in sorted(scene_dir.glob("*.png"))[:2]:
+            (d / p.name).write_bytes(p.read_bytes())
+        (d / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+        return d, []
+    if kind == "text":
+        f = d / "notes.txt"
+        f.write_text("this is not an image\n")
+        return f, []
+    if kind == "mixed":
+        cv2.imwrite(str(d / "a.png"), np.full((100, 200, 3), 128, np.uint8))
+        cv2.imwrite(str(d / "b.png"), np.full((200, 100, 3), 64, np.uint8))
+        return d, []
+    if kind == "missing_ckpt":
+        return scene_dir, ["--ckpt", str(tmp_path / "nope.pt")]
+    if kind == "wrong_ckpt":
+        ck = tmp_path / "wrong.pt"
+        torch.save({"encoder.weight": torch.zeros(3, 3)}, ck)
+        return scene_dir, ["--ckpt", str(ck)]
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind", ["empty", "corrupt", "text", "mixed", "missing_ckpt", "wrong_ckpt"])
+def test_bad_inputs_one_line_exit_2_nothing_written(kind, scene_dir, tmp_path, capsys):
+    src, extra = _bad_case(kind, tmp_path, scene_dir)
+    out = tmp_path / f"out_{kind}"
+    code, _, err = run(["reconstruct", str(src), "--out", str(out), "--config", "tiny", "--resolution", str(RES),
+                        *extra], capsys)
+    lines = [l for l in err.strip().splitlines() if l.startswith("litevggt:")]
+    assert code == 2, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_module_entry_point_exit_codes(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = subprocess.run([sys.executable, "-m", "litevggt", "reconstruct", str(empty), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().startswith("litevggt: error:"), r.stderr
+    r = subprocess.run([sys.executable, "-m", "litevggt", "frobnicate"], capture_output=True, text=True)
+    assert r.returncode == 2
+
+
+def test_info_describes_checkpoint(tmp_path, tiny_state_dict, capsys):
+    from litevggt.checkpoint import save_checkpoint
+    path = save_checkpoint(tiny_state_dict, tmp_path / "tiny.safetensors")
+    code, out, _ = run(["info", str(path)], capsys)
+    assert code == 0
+    info = json.loads(out)
+    assert info["architecture"] == "tiny" and info["missing_keys"] == [] and info["unexpected_keys"] == []
+    assert info["parameters"] == 1_299_708 and info["layout"] == "upstream"
+
+
+def test_demo_runs_on_bundled_scene(tmp_path, capsys, caplog):
+    out = tmp_path / "demo"
+    code, _, err = run(["demo", "--out", str(out), "--frames", "3", "--resolution", str(RES)], capsys)
+    assert code == 0, err
+    assert "RANDOM weights" in caplog.text and "facebook/VGGT-1B" in caplog.text
+    assert (out / "points.ply").is_file() and (out / "summary.json").is_file()
