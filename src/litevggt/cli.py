@@ -143,9 +143,13 @@ def reconstruct(args: argparse.Namespace) -> dict:
     from .utils.geometry import pose_encoding_to_extri_intri
     from .utils.images import load_and_preprocess_images_with_info
 
+    from tqdm import tqdm
+
     out = Path(args.out)
     check_out_dir(out, args.overwrite)
     timing: dict[str, float] = {}
+    bar = tqdm(total=4, desc="reconstruct", unit="stage", leave=False,
+               disable=True if getattr(args, "quiet", False) else None)  # None: only on a terminal
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="litevggt-") as tmp:
         paths = resolve_frames(args.input, args.stride, args.max_frames, Path(tmp) / "video")
@@ -158,6 +162,8 @@ def reconstruct(args: argparse.Namespace) -> dict:
                         f"({', '.join(f'{h}x{w}' for h, w in distinct[:4])}); pass --pad-mixed to pad them to one "
                         "size (white borders, as upstream) or use images from one camera")
     timing["load_s"] = time.perf_counter() - t0
+    bar.set_postfix_str(f"loaded {len(paths)} images")
+    bar.update()
     device = pick_device(args.device)
     have_ckpt = args.ckpt is not None
     cfg = load_config(args.config, have_ckpt)
@@ -200,6 +206,8 @@ def reconstruct(args: argparse.Namespace) -> dict:
         except (ImportError, ValueError) as e:
             raise UserError(f"--fp8 {args.fp8}: {e}") from e
     timing["model_s"] = time.perf_counter() - t0
+    bar.set_postfix_str("model ready")
+    bar.update()
     t0 = time.perf_counter()
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -208,6 +216,8 @@ def reconstruct(args: argparse.Namespace) -> dict:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     timing["inference_s"] = time.perf_counter() - t0
+    bar.set_postfix_str("inference done")
+    bar.update()
     stats = model.last_merge_stats
     t0 = time.perf_counter()
     # float64 so that the rotations are orthonormal to ~1e-15 (COLMAP stores quaternions)
@@ -220,6 +230,8 @@ def reconstruct(args: argparse.Namespace) -> dict:
     names = [p.name for p in paths]
     write_outputs(out, result, names, (H, W), args.conf_threshold, args.overwrite)
     timing["export_s"] = time.perf_counter() - t0
+    bar.update()
+    bar.close()
     summary = {
         "litevggt_version": __version__, "torch_version": torch.__version__,
         "input": {"source": str(args.input), "frames": S, "names": names, "image_hw": [H, W]},
