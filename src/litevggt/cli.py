@@ -385,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="describe a checkpoint")
     i.add_argument("ckpt")
     sub.add_parser("bench", help="speed/memory benchmark (see litevggt bench --help)", add_help=False)
+    sub.add_parser("eval", help="the paper's evaluations on a dataset folder (see litevggt eval --help)", add_help=False)
     return ap
 
 
@@ -393,6 +394,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "bench":
         from .bench import main as bench_main
         return bench_main(argv[1:])
+    if argv and argv[0] == "eval":
+        from .eval.runner import main as eval_main
+        return eval_main(argv[1:])
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
