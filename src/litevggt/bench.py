@@ -47,7 +47,7 @@ def cpu_preset() -> VGGTConfig:
 
 PRESETS: dict[str, tuple[Callable[[], VGGTConfig], tuple[int, int], tuple[int, ...]]] = {
     # name: (config, (H, W), default frame counts)
-    "cpu": (cpu_preset, (112, 112), (32, 96, 192)),
+    "cpu": (cpu_preset, (112, 112), (64, 192, 384)),
     "tiny": (lambda: VGGTConfig.tiny(enable_track=False), (56, 56), (4, 8)),
     "vggt-1b": (lambda: VGGTConfig(enable_track=False), (392, 518), (100, 300, 1000)),
 }
@@ -196,19 +196,22 @@ def _child_main(args: dict) -> dict:
     v = Variant(args["variant"]["name"], args["variant"]["keep_all_layers"],
                 MergeConfig(**args["variant"]["merge"]) if args["variant"]["merge"] else None, args["variant"]["fp8"])
     model = variant_model(base, v)
-    images = make_images(args["frames"], tuple(args["hw"]), args["seed"], device)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    model(images, keep_all_layers=v.keep_all_layers)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"peak_rss_mib": peak / 1024, "forward_growth_mib": (peak - before) / 1024}
+    images = torch.load(args["images"], weights_only=True).to(device)
+    with open("/proc/self/statm") as f:  # current RSS (pages) right before the forward
+        before_kib = int(f.read().split()[1]) * (os.sysconf("SC_PAGE_SIZE") // 1024)
+    with torch.inference_mode():
+        model(images, keep_all_layers=v.keep_all_layers)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB
+    return {"peak_rss_mib": peak / 1024, "rss_before_forward_mib": before_kib / 1024,
+            "forward_growth_mib": (peak - before_kib) / 1024}
 
 
-def measure_memory_subprocess(cfg: VGGTConfig, v: Variant, frames: int, hw: tuple[int, int], seed: int,
-                              threads: int) -> dict:
+def measure_memory_subprocess(cfg: VGGTConfig, v: Variant, images_file: Path, seed: int, threads: int) -> dict:
+    """Peak RSS growth of one forward in a fresh process (same weights: same seed; same images: a file)."""
     from dataclasses import asdict
     payload = {"config": cfg.to_dict(), "variant": {"name": v.name, "keep_all_layers": v.keep_all_layers,
                                                      "merge": asdict(v.merge) if v.merge else None, "fp8": v.fp8},
-               "frames": frames, "hw": list(hw), "seed": seed, "threads": threads, "device": "cpu"}
+               "images": str(images_file), "seed": seed, "threads": threads, "device": "cpu"}
     env = dict(os.environ)
     src = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
@@ -245,12 +248,17 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
     base = build_model(cfg, seed, dev)
     rates = measure_rates(cfg, dev, torch.float32 if dtype == "float32" else getattr(torch, dtype))
     t_start = time.perf_counter()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     results: list[dict] = []
     for S in frames:
         if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
             logger.warning("time budget reached; skipping %d frames and beyond", S)
             break
         images = make_images(S, hw, seed, dev)
+        images_file = out.with_name(f".{out.stem}-images-{S}.pt")
+        if memory and dev.type == "cpu":
+            torch.save(images.cpu(), images_file)
         for v in variants:
             try:
                 model = variant_model(base, v)
@@ -272,12 +280,13 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
                        predicted_s={"aggregator": cost.time(rates, AGGREGATOR_STAGES), "forward": cost.time(rates)})
             if memory:
                 if dev.type == "cpu":
-                    row["memory"] = measure_memory_subprocess(cfg, v, S, hw, seed, torch.get_num_threads())
+                    row["memory"] = measure_memory_subprocess(cfg, v, images_file, seed, torch.get_num_threads())
                 else:
                     row["memory"] = {"cuda_peak_mib": row.pop("cuda_peak_mib")}
             results.append(row)
             logger.info("%4d frames %-11s aggregator %.3fs forward %.3fs", S, v.name, row["aggregator_s"], row["forward_s"])
             del model
+        images_file.unlink(missing_ok=True)
     record = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -291,8 +300,6 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
         "results": results,
         "summary": summarize(results),
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=1))
     os.replace(tmp, out)
@@ -305,16 +312,27 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
 
 
 def _bench_one(model: VGGT, v: Variant, images: torch.Tensor, dev: torch.device, amp, warmup: int, repeats: int) -> dict:
+    """Aggregator: `warmup` + `repeats` runs (median). Whole forward: `repeats` runs; the stage
+    breakdown comes from hooks, on all forward runs on CPU (their cost is negligible there) and on
+    one extra run on CUDA (where each hook synchronises)."""
     keep = v.keep_all_layers
     with torch.inference_mode(), amp:
         agg_times = _timed(lambda: model.aggregator(images, keep_all_layers=keep), dev, warmup, repeats)
         if dev.type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
-        fwd_times = _timed(lambda: model(images, keep_all_layers=keep), dev, 0, repeats)
-        peak = torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None
+            fwd_times = _timed(lambda: model(images, keep_all_layers=keep), dev, 0, repeats)
+            peak = torch.cuda.max_memory_allocated(dev) / 2**20
         timer = StageTimer(model, dev)
         try:
-            model(images, keep_all_layers=keep)
+            if dev.type == "cuda":
+                model(images, keep_all_layers=keep)
+            else:
+                fwd_times = []
+                for _ in range(repeats):
+                    timer.totals.clear()
+                    t0 = time.perf_counter()
+                    model(images, keep_all_layers=keep)
+                    fwd_times.append(time.perf_counter() - t0)
         finally:
             timer.close()
     stages = dict(timer.totals)
@@ -326,7 +344,7 @@ def _bench_one(model: VGGT, v: Variant, images: torch.Tensor, dev: torch.device,
            "aggregator_runs_s": agg_times, "forward_runs_s": fwd_times, "stages_s": stages,
            "plan_computations": stats.plan_computations if stats is not None else 0,
            "tokens_per_layer": dict(stats.tokens_per_layer) if stats is not None else None}
-    if peak is not None:
+    if dev.type == "cuda":
         row["cuda_peak_mib"] = peak
     return row
 
@@ -352,9 +370,10 @@ def summarize(results: list[dict]) -> dict:
             s["cache_saving"] = 1 - lite["aggregator_s"] / nocache["aggregator_s"]
         if "memory" in star and "memory" in lite:
             key = "forward_growth_mib" if "forward_growth_mib" in star["memory"] else "cuda_peak_mib"
-            s["memory_lite_over_star"] = lite["memory"][key] / star["memory"][key]
-            if full and "memory" in full:
-                s["memory_full_over_star"] = full["memory"][key] / star["memory"][key]
+            if star["memory"][key] > 0:
+                s["memory_lite_over_star"] = lite["memory"][key] / star["memory"][key]
+                if full and "memory" in full:
+                    s["memory_full_over_star"] = full["memory"][key] / star["memory"][key]
         out[str(S)] = s
     return out
 

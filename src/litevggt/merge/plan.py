@@ -45,8 +45,8 @@ from .config import MergeConfig
 from .ga import ga_map
 
 # Score elements ([chunk, K] per batch item) per similarity chunk when match_chunk_size is None:
-# 2**23 float32 scores = 32 MiB, plus a bool mask of the same size with frame_window.
-MATCH_SCORE_BUDGET = 1 << 23
+# 2**20 float32 scores = 4 MiB (cache-sized: measured 25% faster than 32 MiB chunks on CPU).
+MATCH_SCORE_BUDGET = 1 << 20
 
 
 class TokenRole(IntEnum):

@@ -1,0 +1,54 @@
+"""The benchmark harness and the cost model (correctness only; speed is measured by scripts/)."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from litevggt import MergeConfig, VGGTConfig
+from litevggt.bench import run_bench
+from litevggt.costs import MachineRates, forward_cost
+from litevggt.merge.plan import count_kept
+
+
+def test_bench_tiny_writes_json_with_every_variant(tmp_path):
+    out = tmp_path / "b.json"
+    rec = run_bench("tiny", frames=(3,), repeats=1, warmup=0, memory=True, plot=False, out=out)
+    data = json.loads(out.read_text())
+    names = {r["variant"] for r in data["results"]}
+    assert names == {"vggt", "vggt_star", "naive", "ga_nocache", "lite"}
+    lite = next(r for r in data["results"] if r["variant"] == "lite")
+    assert lite["tokens_global"] == count_kept(3, 5, (4, 4), MergeConfig()) < lite["tokens_total"]
+    assert lite["plan_computations"] == 1 and lite["stages_s"]["merge_plan"] > 0
+    nocache = next(r for r in data["results"] if r["variant"] == "ga_nocache")
+    assert nocache["plan_computations"] == 4
+    assert {"peak_rss_mib", "forward_growth_mib"} <= set(lite["memory"])
+    assert "3" in rec["summary"] and "predicted_speedup_aggregator" in rec["summary"]["3"]
+    assert data["machine"]["threads"] >= 1 and data["command"]
+
+
+def test_bench_rejects_unknown_preset(tmp_path):
+    with pytest.raises(ValueError, match="unknown preset"):
+        run_bench("huge", out=tmp_path / "x.json")
+
+
+def test_cost_model_counts_merged_tokens_and_plans():
+    cfg = VGGTConfig()
+    vanilla = forward_cost(cfg, 100, 392, 518)
+    lite = forward_cost(cfg, 100, 392, 518, MergeConfig())
+    nocache = forward_cost(cfg, 100, 392, 518, MergeConfig.every_layer())
+    assert vanilla.tokens_global == 100 * 1041
+    assert lite.tokens_global == count_kept(100, 5, (28, 37), MergeConfig())
+    g_v, g_l = vanilla.stages["global_attention"], lite.stages["global_attention"]
+    ratio = (lite.tokens_global / vanilla.tokens_global) ** 2
+    assert g_l.attn_flops == pytest.approx(g_v.attn_flops * ratio)
+    assert nocache.stages["merge_plan"].flops == pytest.approx(6 * lite.stages["merge_plan"].flops)
+    assert vanilla.stages["frame_attention"].flops == lite.stages["frame_attention"].flops
+    rates = MachineRates()
+    assert lite.time(rates) < nocache.time(rates) < vanilla.time(rates)
+
+
+def test_gpu_check_script_is_valid_bash():
+    script = Path(__file__).parents[1] / "scripts" / "gpu_check.sh"
+    assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
