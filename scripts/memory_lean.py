@@ -27,11 +27,12 @@ torch.set_num_threads(args["threads"])
 cfg = VGGTConfig.from_dict(args["config"])
 model = VGGT(cfg).eval()
 images = torch.rand(1, args["frames"], 3, args["size"], args["size"], generator=torch.Generator().manual_seed(0))
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+from litevggt.bench import proc_status_kib  # VmHWM: ru_maxrss is inherited over fork+exec on Linux
+before = proc_status_kib("VmRSS")
 t0 = time.perf_counter()
 out = model(images, keep_all_layers=args["keep_all"])
 dt = time.perf_counter() - t0
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+peak = proc_status_kib("VmHWM")
 print(json.dumps({"peak_rss_mib": peak / 1024, "rss_before_forward_mib": before / 1024,
                   "forward_growth_mib": (peak - before) / 1024, "forward_s": dt,
                   "depth_checksum": float(out["depth"].double().sum())}))

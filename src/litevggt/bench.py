@@ -187,8 +187,6 @@ print("RESULT " + json.dumps(_child_main(json.loads(sys.argv[1]))))
 
 
 def _child_main(args: dict) -> dict:
-    import resource
-
     torch.set_num_threads(args["threads"])
     device = torch.device(args["device"])
     cfg = VGGTConfig.from_dict(args["config"])
@@ -197,13 +195,25 @@ def _child_main(args: dict) -> dict:
                 MergeConfig(**args["variant"]["merge"]) if args["variant"]["merge"] else None, args["variant"]["fp8"])
     model = variant_model(base, v)
     images = torch.load(args["images"], weights_only=True).to(device)
-    with open("/proc/self/statm") as f:  # current RSS (pages) right before the forward
-        before_kib = int(f.read().split()[1]) * (os.sysconf("SC_PAGE_SIZE") // 1024)
+    before_kib = proc_status_kib("VmRSS")  # current RSS right before the forward
     with torch.inference_mode():
         model(images, keep_all_layers=v.keep_all_layers)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB
+    # VmHWM, not ru_maxrss: Linux carries ru_maxrss over fork+exec from the (large) parent process.
+    peak = proc_status_kib("VmHWM")
     return {"peak_rss_mib": peak / 1024, "rss_before_forward_mib": before_kib / 1024,
             "forward_growth_mib": (peak - before_kib) / 1024}
+
+
+def proc_status_kib(field: str) -> int:
+    """A memory field of /proc/self/status in KiB (Linux); falls back to ru_maxrss elsewhere."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def measure_memory_subprocess(cfg: VGGTConfig, v: Variant, images_file: Path, seed: int, threads: int) -> dict:

@@ -266,13 +266,10 @@ def _peak_memory_mib(device) -> float:
 
 
 def _atomic_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(data, indent=1, default=str))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    from .io import atomic_write
+
+    with atomic_write(path, "w") as f:
+        f.write(json.dumps(data, indent=1, default=str))
 
 
 def write_outputs(out: Path, r: dict, names: list[str], hw: tuple[int, int], conf_threshold: float, overwrite: bool) -> None:

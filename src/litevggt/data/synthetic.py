@@ -1022,18 +1022,13 @@ def render_scene(
 # writing
 # ------------------------------------------------------------------------------------------------
 def _atomic_write(path: Path, data: Union[bytes, str]) -> None:
-    """Write ``data`` (str as UTF-8) to a temporary sibling of ``path``, then rename it into place."""
+    """Write ``data`` (str as UTF-8) through :func:`litevggt.io.atomic_write` (temporary sibling, then rename)."""
+    from ..io import atomic_write
+
     if isinstance(data, str):
         data = data.encode("utf-8")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path, "wb") as fh:
+        fh.write(data)
 
 
 def _npy_bytes(arr: np.ndarray) -> bytes:
