@@ -7,9 +7,9 @@ Per transformer block over ``n`` sequences of ``L`` tokens, width C, MLP ratio r
 
 * matmul FLOPs   ``2 n L C^2 (4 + 2r)``           (qkv 3C^2, proj C^2, fc1/fc2 r C^2 each)
 * attention FLOPs ``4 n L^2 C``                    (QK^T and AV)
-* memory traffic ``n L C * BYTES_PER_TOKEN_CHANNEL`` element-bytes for the memory-bound ops
-  (two LayerNorms, q/k norms, RoPE, GELU over rC, residual adds, LayerScales, reshapes),
-  counted as reads + writes in the activation dtype.
+* memory traffic ``n C (L * passes + K * 7)`` elements for the memory-bound ops (two LayerNorms,
+  q/k norms, RoPE, GELU over rC, residual adds, LayerScales, reshapes; SDPA input/output on the K
+  tokens that enter attention), counted op by op as reads + writes in the activation dtype.
 
 Token merging changes only the global blocks: attention and the output projection run on K of
 N = S*P tokens (K from :func:`litevggt.merge.count_kept`), qkv, the MLP and norms still run on
@@ -26,11 +26,19 @@ from .config import VGGTConfig
 from .merge import MergeConfig
 from .merge.plan import count_kept
 
-# Element passes of memory-bound work per token and channel in one block (read + write):
-# norm1 2, norm2 2, q/k norm 4, RoPE on q,k 6, qkv split/transposes 6, GELU 2r, fc-bias adds ~2,
-# two LayerScale+residual 6. Values for r = 4 give 36 passes.
-def _passes(mlp_ratio: float) -> float:
-    return 2 + 2 + 4 + 6 + 6 + 2 * mlp_ratio + 2 + 6
+# Element passes (reads + writes, in units of one [L, C] tensor) of the memory-bound work of one
+# block, counted op by op for our implementation: norm1 2, qkv output 3, q/k norms 4, RoPE on q and
+# k 26 (slices, neg, cat, two muls, add, cat per tensor) + 2 for the cos/sin lookups, LayerScale and
+# residual 6, norm2 2, fc1 output r, GELU 2r, fc2 input r, second LayerScale and residual 5.
+def _passes_all(mlp_ratio: float) -> float:
+    return 2 + 3 + 4 + 26 + 2 + 6 + 2 + 4 * mlp_ratio + 5
+
+
+# Passes on the tokens that enter attention (K of L when merged): SDPA reads q, k, v and writes its
+# output 4, the head transpose 2, the projection's output 1.
+ATTN_IO_PASSES = 7.0
+# Merge (index_add of q, k, v over N, a copy of v, the division over K) and unmerge (a gather).
+MERGE_PASSES = 3 + 1 + 1 + 2
 
 
 @dataclass(frozen=True)
@@ -67,9 +75,9 @@ def block_cost(n: int, L: int, C: int, mlp_ratio: float, dtype_bytes: int = 4, k
     K = L if kept is None else kept
     mm = 2 * n * L * C * C * (3 + 2 * mlp_ratio) + 2 * n * K * C * C  # qkv + MLP on L, proj on K
     attn = 4 * n * K * K * C
-    by = n * L * C * _passes(mlp_ratio) * dtype_bytes
+    by = n * (L * _passes_all(mlp_ratio) + K * ATTN_IO_PASSES) * C * dtype_bytes
     if kept is not None and kept != L:
-        by += n * L * C * (3 + 3 + 1 + 1) * dtype_bytes  # merge q/k/v scatter + unmerge gather
+        by += n * L * C * MERGE_PASSES * dtype_bytes
     return StageCost(mm, attn, by)
 
 
