@@ -20,11 +20,12 @@ def main(path: str) -> None:
         mem = mem.get("forward_growth_mib", mem.get("cuda_peak_mib", float("nan")))
         print(f"| {x['frames']} | {x['variant']} | {x['tokens_global']} / {x['tokens_total']} | {x['aggregator_s']:.3f} | "
               f"{x['forward_s']:.3f} | {x['stages_s']['merge_plan']:.3f} | {mem:.0f} |")
-    print("\n| frames | LiteVGGT vs VGGT* (aggregator) | predicted by the cost model | measured / predicted | "
+    print("\n| frames | LiteVGGT vs VGGT* (aggregator) | vs VGGT (same compute as VGGT*) | predicted by the cost model | measured / predicted | "
           "plan share of LiteVGGT aggregator | cache saving vs every-layer plans | memory LiteVGGT / VGGT* | memory keep-all / VGGT* |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for S, s in r["summary"].items():
-        print(f"| {S} | {s['speedup_aggregator']:.2f}x | {s['predicted_speedup_aggregator']:.2f}x | "
+        print(f"| {S} | {s['speedup_aggregator']:.2f}x | {s.get('speedup_aggregator_vs_vggt', float('nan')):.2f}x | "
+              f"{s['predicted_speedup_aggregator']:.2f}x | "
               f"{s['measured_over_predicted']:.2f} | {100 * s['plan_fraction_of_lite_aggregator']:.0f}% | "
               f"{100 * s.get('cache_saving', float('nan')):.0f}% | {s.get('memory_lite_over_star', float('nan')):.2f} | "
               f"{s.get('memory_full_over_star', float('nan')):.2f} |")

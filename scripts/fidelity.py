@@ -58,7 +58,9 @@ def main() -> None:
         for name, merge in VARIANTS.items():
             lite = LiteVGGT.from_vggt(base, merge=merge.replace(seed=seed))
             out = lite(images)
+            t0 = time.perf_counter()
             tokens, _ = lite.aggregator(images)
+            agg_s = time.perf_counter() - t0
             st = lite.last_merge_stats
             first_plan = st.plan_stats[st.plan_layers[0]]
             rows[name].append({
@@ -68,6 +70,7 @@ def main() -> None:
                 "world_points": rel(out["world_points"], ref["world_points"]),
                 "pose_enc": rel(out["pose_enc"], ref["pose_enc"]),
                 "kept_fraction": st.kept_fraction(st.plan_layers[0]),
+                "aggregator_s": agg_s,
                 "frac_sources_to_first_frame": first_plan["frac_sources_to_first_frame"],
                 "mean_cluster_size": first_plan["mean_cluster_size"],
                 "max_cluster_size": first_plan["max_cluster_size"],
@@ -89,6 +92,8 @@ def main() -> None:
         print(f"{name:{w}}  {s['kept_fraction']['mean']:.3f}  {s['tokens']['mean']:.4f}  {s['depth']['mean']:.4f}  "
               f"{s['world_points']['mean']:.4f}  {s['pose_enc']['mean']:.4f}  {s['frac_sources_to_first_frame']['mean']:.2f}    "
               f"{s['mean_cluster_size']['mean']:.1f}/{s['max_cluster_size']['mean']:.0f}")
+    sw = summary["ga_size_weighted"]["aggregator_s"]["mean"] / summary["ga"]["aggregator_s"]["mean"]
+    print(f"size-weighted attention costs {100 * (sw - 1):+.1f}% aggregator time versus plain ga (attn_mask bias)")
     print(f"wrote {a.out}")
 
 

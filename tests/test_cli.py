@@ -137,3 +137,40 @@ def test_demo_runs_on_bundled_scene(tmp_path, capsys, caplog):
     assert code == 0, err
     assert "RANDOM weights" in caplog.text and "facebook/VGGT-1B" in caplog.text
     assert (out / "points.ply").is_file() and (out / "summary.json").is_file()
+
+
+def test_memory_estimate_refuses_runs_that_cannot_fit(scene_dir, tmp_path, capsys, monkeypatch):
+    import litevggt.cli as cli
+    monkeypatch.setattr(cli, "available_memory", lambda device: 1 << 20)  # pretend 1 MiB is free
+    out = tmp_path / "o"
+    code, _, err = run(["reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny", "--resolution", str(RES)], capsys)
+    assert code == 2 and "exceeds" in err and "--max-frames" in err
+    assert not out.exists()
+
+
+def test_video_input_frames_sampled_in_order(tmp_path, capsys, caplog):
+    from litevggt.data.synthetic import render_scene
+    scene = render_scene(num_frames=6, height=112, width=140, seed=2)
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (140, 112))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video (needed to make the test clip)")
+    for img in (scene.images.permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8):
+        writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    writer.release()
+    out = tmp_path / "rec"
+    code, _, err = run(["reconstruct", str(video), "--out", str(out), "--config", "tiny", "--resolution", str(RES),
+                        "--stride", "2"], capsys)
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["input"]["names"] == ["frame_000000.png", "frame_000002.png", "frame_000004.png"]
+    assert "sampled 3 frames" in caplog.text
+
+
+def test_max_frames_says_what_it_skips(scene_dir, tmp_path, capsys, caplog):
+    out = tmp_path / "o"
+    code, _, err = run(["reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny", "--resolution", str(RES),
+                        "--max-frames", "2"], capsys)
+    assert code == 0, err
+    assert json.loads((out / "summary.json").read_text())["input"]["frames"] == 2
+    assert "skipping the last 2 frames" in caplog.text

@@ -269,20 +269,48 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
         images_file = out.with_name(f".{out.stem}-images-{S}.pt")
         if memory and dev.type == "cpu":
             torch.save(images.cpu(), images_file)
+        models: dict[str, VGGT] = {}
         for v in variants:
             try:
-                model = variant_model(base, v)
+                models[v.name] = variant_model(base, v)
             except (ImportError, ValueError) as e:
                 results.append({"frames": S, "variant": v.name, "skipped": str(e)})
+        runnable = [v for v in variants if v.name in models]
+        # Aggregator timings interleaved across variants (v1, v2, ..., v1, v2, ...) so that drift in a
+        # shared machine's speed hits every variant alike; then per variant the forward and its breakdown.
+        agg_times: dict[str, list[float]] = {v.name: [] for v in runnable}
+        oom: dict[str, str] = {}
+        with torch.inference_mode(), amp:
+            for rep in range(warmup + repeats):
+                for v in runnable:
+                    if v.name in oom:
+                        continue
+                    try:
+                        t = _timed(lambda: models[v.name].aggregator(images, keep_all_layers=v.keep_all_layers),
+                                   dev, 0, 1)[0]
+                    except torch.cuda.OutOfMemoryError as e:
+                        oom[v.name] = f"out of memory: {str(e).splitlines()[0]}"
+                        torch.cuda.empty_cache()
+                        continue
+                    if rep >= warmup:
+                        agg_times[v.name].append(t)
+        for v in runnable:
+            model = models.pop(v.name)
+            if v.name in oom:
+                results.append({"frames": S, "variant": v.name, "skipped": oom[v.name]})
+                logger.warning("%4d frames %-11s %s", S, v.name, oom[v.name])
                 continue
             try:
-                row = _bench_one(model, v, images, dev, amp, warmup, repeats)
+                row = _bench_forward(model, v, images, dev, amp, repeats)
             except torch.cuda.OutOfMemoryError as e:
                 results.append({"frames": S, "variant": v.name, "skipped": f"out of memory: {str(e).splitlines()[0]}"})
                 logger.warning("%4d frames %-11s out of memory", S, v.name)
                 del model
                 torch.cuda.empty_cache()
                 continue
+            row["aggregator_runs_s"] = agg_times[v.name]
+            row["aggregator_s"] = statistics.median(agg_times[v.name])
+            row["aggregator_min_s"] = min(agg_times[v.name])
             cost = forward_cost(cfg, S, *hw, merge=v.merge)
             row.update(frames=S, variant=v.name, tokens_total=cost.tokens_total,
                        tokens_global=cost.tokens_global if v.merge else cost.tokens_total,
@@ -321,13 +349,12 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
     return record
 
 
-def _bench_one(model: VGGT, v: Variant, images: torch.Tensor, dev: torch.device, amp, warmup: int, repeats: int) -> dict:
-    """Aggregator: `warmup` + `repeats` runs (median). Whole forward: `repeats` runs; the stage
-    breakdown comes from hooks, on all forward runs on CPU (their cost is negligible there) and on
-    one extra run on CUDA (where each hook synchronises)."""
+def _bench_forward(model: VGGT, v: Variant, images: torch.Tensor, dev: torch.device, amp, repeats: int) -> dict:
+    """Whole forward: `repeats` runs (median); the stage breakdown comes from hooks, on all forward
+    runs on CPU (their cost is negligible there) and on one extra run on CUDA (where each hook
+    synchronises)."""
     keep = v.keep_all_layers
     with torch.inference_mode(), amp:
-        agg_times = _timed(lambda: model.aggregator(images, keep_all_layers=keep), dev, warmup, repeats)
         if dev.type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
             fwd_times = _timed(lambda: model(images, keep_all_layers=keep), dev, 0, repeats)
@@ -350,8 +377,7 @@ def _bench_one(model: VGGT, v: Variant, images: torch.Tensor, dev: torch.device,
     plan_s = stats.plan_time_s if stats is not None else 0.0
     stages["merge_plan"] = plan_s
     stages["global_attention"] = stages.get("global_attention", 0.0) - plan_s
-    row = {"aggregator_s": statistics.median(agg_times), "forward_s": statistics.median(fwd_times),
-           "aggregator_runs_s": agg_times, "forward_runs_s": fwd_times, "stages_s": stages,
+    row = {"forward_s": statistics.median(fwd_times), "forward_runs_s": fwd_times, "stages_s": stages,
            "plan_computations": stats.plan_computations if stats is not None else 0,
            "tokens_per_layer": dict(stats.tokens_per_layer) if stats is not None else None}
     if dev.type == "cuda":
@@ -376,6 +402,8 @@ def summarize(results: list[dict]) -> dict:
             "kept_fraction": lite["tokens_global"] / lite["tokens_total"],
         }
         s["measured_over_predicted"] = s["speedup_aggregator"] / s["predicted_speedup_aggregator"]
+        if full:  # upstream-style VGGT does the same compute as VGGT*: a cross-check of the noise
+            s["speedup_aggregator_vs_vggt"] = full["aggregator_s"] / lite["aggregator_s"]
         if nocache:
             s["cache_saving"] = 1 - lite["aggregator_s"] / nocache["aggregator_s"]
         if "memory" in star and "memory" in lite:
