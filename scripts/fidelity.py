@@ -51,6 +51,7 @@ def main() -> None:
     cfg = cpu_preset()
     images = make_images(a.frames, tuple(a.size), seed=0)
     rows: dict[str, list[dict]] = {k: [] for k in VARIANTS}
+    torch.set_grad_enabled(False)
     for seed in a.seeds:
         base = randomize_weights(VGGT(cfg), seed).eval()
         ref = base(images)

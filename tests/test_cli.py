@@ -149,6 +149,8 @@ def test_memory_estimate_refuses_runs_that_cannot_fit(scene_dir, tmp_path, capsy
 
 
 def test_video_input_frames_sampled_in_order(tmp_path, capsys, caplog):
+    import logging
+    caplog.set_level(logging.INFO, logger="litevggt")
     from litevggt.data.synthetic import render_scene
     scene = render_scene(num_frames=6, height=112, width=140, seed=2)
     video = tmp_path / "clip.avi"

@@ -301,7 +301,7 @@ def demo(args: argparse.Namespace) -> dict:
                              width=args.resolution, trajectory="orbit", seed=0)
         write_image_folder(scene, scene_dir)
         ns = argparse.Namespace(**vars(args))
-        ns.input = str(scene_dir)
+        ns.input = str(scene_dir / "frame_*.png")  # only the frames, not the ground-truth files beside them
         for k, v in dict(stride=1, max_frames=None, merge="ga", fp8="off", no_points_head=False, pad_mixed=False).items():
             if not hasattr(ns, k):
                 setattr(ns, k, v)
