@@ -210,3 +210,12 @@ def test_random_destination_control_keeps_partition(tiny_model, seq_images):
     assert not torch.equal(a["depth"], b["depth"])
     with pytest.raises(ValueError, match="matching"):
         MergeConfig(matching="nearest")
+
+
+def test_size_weighted_channel_mode_equals_mask_mode(tiny_model, images):
+    mask = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig(size_weighted=True, size_weighted_mode="mask")), images)
+    chan = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig(size_weighted=True, size_weighted_mode="channel")), images)
+    for k in KEYS:
+        torch.testing.assert_close(chan[k], mask[k], rtol=1e-4, atol=1e-4)
+    plain = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig()), images)
+    assert not torch.allclose(plain["depth"], mask["depth"], rtol=1e-4, atol=1e-4)

@@ -54,6 +54,11 @@ class MergeConfig:
         start_layer: global layers before it attend over all tokens (no merging).
         size_weighted: add log(cluster size) to each merged key's logit (ToMe's proportional
             attention; beyond the paper, off by default).
+        size_weighted_mode: how the log(size) term (and the mask of padding slots) reaches
+            attention: ``"mask"`` (an additive ``attn_mask``), ``"channel"`` (one extra head channel:
+            1 on the query side, log(size)*sqrt(d) on the key side, 0 on the value side, padded to a
+            multiple of 8, so mask-free flash kernels stay usable) or ``"auto"`` (channel on CUDA,
+            mask elsewhere). Both give the same result up to rounding.
         specials_absorb: special tokens (camera + registers) are destinations that sources may
             merge into (the official code's behaviour, default). False keeps them as themselves,
             outside the matching.
@@ -77,6 +82,7 @@ class MergeConfig:
     recompute_layers: tuple[int, ...] | None = (0, 6, 12, 18)
     start_layer: int = 0
     size_weighted: bool = False
+    size_weighted_mode: str = "auto"
     specials_absorb: bool = True
     seed: int = 0
     match_chunk_size: int | None = None
@@ -123,6 +129,8 @@ class MergeConfig:
         _check(_is_int(self.seed) and self.seed >= 0, f"MergeConfig.seed must be an int >= 0; got {self.seed!r}")
         _check(self.match_chunk_size is None or (_is_int(self.match_chunk_size) and self.match_chunk_size >= 1),
                f"MergeConfig.match_chunk_size must be None (adaptive) or an int >= 1; got {self.match_chunk_size!r}")
+        _check(self.size_weighted_mode in ("auto", "mask", "channel"),
+               f"MergeConfig.size_weighted_mode must be 'auto', 'mask' or 'channel'; got {self.size_weighted_mode!r}")
         _check(self.matching in ("cosine", "random"),
                f"MergeConfig.matching must be 'cosine' or 'random'; got {self.matching!r}")
         _check(self.frame_window is None or (_is_int(self.frame_window) and self.frame_window >= 0),
