@@ -18,7 +18,7 @@ from litevggt.heads.dpt import DPTHead
 from litevggt.heads.track import TrackHead
 
 DATA = Path(__file__).parent / "data"
-MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "vggt" / "vggt1b_params.tsv"
+MANIFEST = Path(__file__).resolve().parent / "data" / "vggt1b_params.tsv"  # copied from the shared vectors
 CASES = ("sq", "rect", "b2", "single", "chunk")
 TRACK_CASES = ("sq", "rect", "b2", "single")  # the chunk case has no queries
 RTOL = ATOL = 1e-5
@@ -87,7 +87,6 @@ def test_tiny_key_layout(modules_cfg, state_dict):
     assert set(track.state_dict()) == set(_sub(state_dict, "track_head."))
 
 
-@pytest.mark.skipif(not MANIFEST.exists(), reason=f"upstream manifest not found at {MANIFEST}")
 def test_vggt1b_key_layout():
     """Keys and shapes of the VGGT-1B heads equal the upstream manifest (built on the meta device)."""
     manifest: dict[str, tuple[int, ...]] = {}
