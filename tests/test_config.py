@@ -84,3 +84,16 @@ def test_config_dict_roundtrip():
     assert VGGTConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(ValueError, match="unknown VGGTConfig fields"):
         VGGTConfig.from_dict({"embed_dimm": 3})
+
+
+def test_shipped_config_files_match_the_dataclasses():
+    import dataclasses
+    from litevggt import MergeConfig
+    root = Path(__file__).parents[1] / "configs"
+    assert VGGTConfig.from_json(root / "vggt-1b.json") == VGGTConfig()
+    assert VGGTConfig.from_json(root / "tiny.json") == VGGTConfig.tiny()
+    for name in ("paper", "official", "every_layer", "once", "naive", "none"):
+        data = json.loads((root / f"merge-{name}.json").read_text())
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        assert MergeConfig(**data) == MergeConfig.preset(name), name
+        assert set(data) == {f.name for f in dataclasses.fields(MergeConfig)}
