@@ -28,10 +28,10 @@ from .merge.plan import count_kept
 
 # Element passes (reads + writes, in units of one [L, C] tensor) of the memory-bound work of one
 # block, counted op by op for our implementation: norm1 2, qkv output 3, q/k norms 4, RoPE on q and
-# k 26 (slices, neg, cat, two muls, add, cat per tensor) + 2 for the cos/sin lookups, LayerScale and
+# k 14 (per tensor and axis: four muls, an add and a sub on quarter-size views) + 2 for the cos/sin lookups, LayerScale and
 # residual 6, norm2 2, fc1 output r, GELU 2r, fc2 input r, second LayerScale and residual 5.
 def _passes_all(mlp_ratio: float) -> float:
-    return 2 + 3 + 4 + 26 + 2 + 6 + 2 + 4 * mlp_ratio + 5
+    return 2 + 3 + 4 + 14 + 2 + 6 + 2 + 4 * mlp_ratio + 5
 
 
 # Passes on the tokens that enter attention (K of L when merged): SDPA reads q, k, v and writes its

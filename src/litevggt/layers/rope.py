@@ -41,12 +41,6 @@ class RotaryEmbedding2D(nn.Module):
         angles = torch.cat([angles, angles], dim=-1)  # [M, dim]
         return angles.cos(), angles.sin()
 
-    @staticmethod
-    def _rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-        half = x.shape[-1] // 2
-        rotated = torch.cat([-x[..., half:], x[..., :half]], dim=-1)
-        return x * cos + rotated * sin
-
     def forward(self, x: Tensor, pos: Tensor, tokens_first: bool = False) -> Tensor:
         """Rotate q or k.
 
@@ -57,14 +51,29 @@ class RotaryEmbedding2D(nn.Module):
         d = x.shape[-1]
         if d % 4:
             raise ValueError(f"2D RoPE needs a head dim divisible by 4; got {d}")
-        axis = d // 2
+        axis, half = d // 2, d // 4
         cos_t, sin_t = self.tables(pos, axis)
-        cos_t, sin_t = cos_t.to(x.dtype), sin_t.to(x.dtype)
-        out = []
-        for a, xa in enumerate((x[..., :axis], x[..., axis:])):
+        cos_t, sin_t = cos_t[:, :half].to(x.dtype), sin_t[:, :half].to(x.dtype)  # angles are duplicated
+        differentiable = torch.is_grad_enabled() and x.requires_grad  # out= ops have no autograd
+        out = None if differentiable else torch.empty_like(x)
+        tmp = None if differentiable else torch.empty_like(x[..., :half])
+        parts = []
+        for a in range(2):  # axis 0: rows (first half of d), axis 1: columns
             p = pos[..., a]  # [B, L]
-            cos = nn.functional.embedding(p, cos_t)  # [B, L, axis]
+            cos = nn.functional.embedding(p, cos_t)  # [B, L, half]
             sin = nn.functional.embedding(p, sin_t)
             cos, sin = (cos[:, :, None], sin[:, :, None]) if tokens_first else (cos[:, None], sin[:, None])
-            out.append(self._rotate(xa, cos, sin))
-        return torch.cat(out, dim=-1)
+            lo = a * axis
+            x1, x2 = x[..., lo:lo + half], x[..., lo + half:lo + axis]
+            # rotate-half: y = x * cos + [-x2, x1] * sin (the same roundings either way)
+            if differentiable:
+                parts += [x1 * cos - x2 * sin, x2 * cos + x1 * sin]
+                continue
+            o1, o2 = out[..., lo:lo + half], out[..., lo + half:lo + axis]  # written in place
+            torch.mul(x1, cos, out=o1)
+            torch.mul(x2, sin, out=tmp)
+            torch.sub(o1, tmp, out=o1)
+            torch.mul(x2, cos, out=o2)
+            torch.mul(x1, sin, out=tmp)
+            torch.add(o2, tmp, out=o2)
+        return torch.cat(parts, dim=-1) if differentiable else out
