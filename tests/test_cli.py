@@ -156,7 +156,7 @@ def test_video_input_frames_sampled_in_order(tmp_path, capsys, caplog):
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (140, 112))
     if not writer.isOpened():
-        pytest.skip("this OpenCV build cannot write MJPG video (needed to make the test clip)")
+        pytest.skip(reason="this OpenCV build cannot write MJPG video (needed to make the test clip)")
     for img in (scene.images.permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8):
         writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     writer.release()

@@ -25,8 +25,7 @@ TOL = dict(rtol=1e-5, atol=1e-5)
 
 @pytest.fixture(scope="module")
 def vec():
-    if not VECTORS.exists():
-        pytest.skip(f"missing {VECTORS}")
+    assert VECTORS.exists(), f"the shipped vectors are missing: {VECTORS}"
     with safe_open(str(VECTORS), "pt") as f:
         out = {k: f.get_tensor(k) for k in f.keys()}
         out["image_size_hw"] = tuple(int(v) for v in f.metadata()["image_size_hw"].split(","))
