@@ -53,7 +53,8 @@ class MergeReport:
     total_tokens: int = 0  # S*P per scene
     tokens_per_layer: dict[int, int] = field(default_factory=dict)  # global layer -> tokens entering attention
     plan_layers: list[int] = field(default_factory=list)  # layers that built a plan
-    plan_time_s: float = 0.0  # host wall time spent building GA maps, partitions and matchings
+    plan_time_s: float = 0.0  # host wall time of GA map + partition + matching (on CUDA: up to the
+    # plan's own host synchronisations, so asynchronous kernels may be undercounted)
     plan_stats: dict[int, dict[str, float]] = field(default_factory=dict)  # per plan layer
 
     @property
@@ -70,7 +71,9 @@ class MergeReport:
 
 
 class MergeContext:
-    """Per-forward state: the GA map (computed once), the current partition and plan, and stats.
+    """Per-forward state: the GA map (computed once, at the first merged layer: the Sobel part from
+    the images, the variance part from that layer's normalised patch tokens), the partition (fixed for
+    ``ga``; redrawn at every plan for ``naive``), the current plan, and stats.
 
     Args:
         cfg: the merge configuration.
