@@ -457,6 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--fp8", default=None, help="add a LiteVGGT+FP8 variant with this backend (te|torch|emulate)")
+    ap.add_argument("--variants", nargs="+", help="subset of vggt vggt_star naive ga_nocache lite (lite_fp8 with --fp8)")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--threads", type=int)
     ap.add_argument("--time-budget", type=float, help="seconds after which no new frame count starts")
@@ -464,7 +465,13 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     out = a.out or f"benchmarks/bench_{a.preset}_{torch.device(a.device).type}.json"
-    rec = run_bench(a.preset, a.frames, default_variants(a.fp8), a.device, a.dtype, a.warmup, a.repeats,
+    variants = default_variants(a.fp8)
+    if a.variants:
+        unknown = set(a.variants) - {v.name for v in variants}
+        if unknown:
+            ap.error(f"unknown variants {sorted(unknown)}; choose from {[v.name for v in variants]}")
+        variants = [v for v in variants if v.name in a.variants]
+    rec = run_bench(a.preset, a.frames, variants, a.device, a.dtype, a.warmup, a.repeats,
                     memory=not a.no_memory, out=out, threads=a.threads, time_budget_s=a.time_budget)
     print(json.dumps(rec["summary"], indent=1))
     print(f"wrote {out}")
