@@ -2,7 +2,6 @@ import logging
 
 import pytest
 import torch
-from safetensors.torch import save_file
 
 from litevggt import VGGT, VGGTConfig, CheckpointError
 from litevggt.checkpoint import filter_checkpoint, save_checkpoint

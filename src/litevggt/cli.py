@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import shutil
 import sys
 import tempfile
@@ -139,7 +138,7 @@ def reconstruct(args: argparse.Namespace) -> dict:
     from .costs import activation_bytes
     from .lite import LiteVGGT
     from .merge import MergeConfig
-    from .models.vggt import VGGT, autocast_for
+    from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri
     from .utils.images import load_and_preprocess_images_with_info
 

@@ -156,8 +156,8 @@ def forward_cost(cfg: VGGTConfig, frames: int, height: int, width: int, merge: M
 
 def activation_bytes(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeConfig | None = None,
                      batch: int = 1, dtype_bytes: int = 4) -> int:
-    """Rough peak of live activations in inference: kept layers + the widest block temporaries +
-    one DPT chunk. Used to refuse runs that cannot fit before they start."""
+    """Rough peak of live activations in inference (weights not included): kept layers + the widest
+    block temporaries + one DPT chunk. Used to refuse runs that cannot fit before they start."""
     p = cfg.patch_size
     h, w = height // p, width // p
     P = cfg.patch_start_idx + h * w
@@ -168,5 +168,4 @@ def activation_bytes(cfg: VGGTConfig, frames: int, height: int, width: int, merg
     chunk = min(frames, cfg.frames_chunk_size) * batch
     f = cfg.dpt.features
     dpt = chunk * (8 * h) * (8 * w) * f * dtype_bytes * 3 + chunk * height * width * (f // 2) * dtype_bytes * 3
-    weights = 0
-    return int(kept + block + dpt + weights)
+    return int(kept + block + dpt)

@@ -136,7 +136,7 @@ class VGGT(nn.Module):
         """
         from ..checkpoint import load_into
 
-        model = cls(config, **kwargs) if kwargs else cls(config)
+        model = cls(config, **kwargs)
         load_into(model, source, strict=strict, map_location=map_location)
         return finalize(model, device, fp8)
 
