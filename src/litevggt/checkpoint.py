@@ -45,6 +45,7 @@ class FilterReport:
     stripped_prefix: str | None = None
     te_extra_state: dict[str, Any] = field(default_factory=dict)  # kept for the TE FP8 backend
     renamed: int = 0
+    dropped_heads: dict[str, int] = field(default_factory=dict)  # disabled head -> keys dropped after matching
 
     def notes(self) -> list[str]:
         out = []
@@ -56,11 +57,42 @@ class FilterReport:
             out.append(f"converted Transformer-Engine names ({self.renamed} keys renamed); "
                        f"{len(self.te_extra_state)} '_extra_state' entries (FP8 metadata) set aside: they "
                        "are used only by the Transformer-Engine FP8 backend")
+        for head, n in self.dropped_heads.items():
+            out.append(f"dropped the {n} keys of the {head} (disabled in this model), after checking them "
+                       "against the full architecture")
         return out
 
 
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".bin", ".safetensors", ".ckpt")
+
+
 def _is_hub_id(s: str) -> bool:
-    return bool(re.fullmatch(r"[A-Za-z0-9][\w.-]*/[\w.-]+", s)) and not os.path.exists(s)
+    """``owner/name`` that is not a file-system path: no checkpoint suffix, no existing first component."""
+    if not re.fullmatch(r"[A-Za-z0-9][\w.-]*/[\w.-]+", s) or os.path.exists(s):
+        return False
+    if s.lower().endswith(CHECKPOINT_SUFFIXES) or os.path.isdir(s.split("/")[0]):
+        return False  # a path with a typo, not a repo id
+    return True
+
+
+def resolve_source(source: str | os.PathLike) -> Path | str:
+    """Check where a checkpoint comes from without reading it: an existing path, or a hub repo id.
+
+    Raises CheckpointError for a path that does not exist (with the closest existing folder named),
+    so that a typo is never sent to the Hugging Face Hub and is caught before a model is built.
+    """
+    path = Path(source)
+    if path.exists():
+        if path.is_dir() and not any((path / n).exists() for n in HUB_FILENAMES):
+            raise CheckpointError(f"checkpoint folder {str(path)!r} holds none of {HUB_FILENAMES}")
+        return path
+    if isinstance(source, str) and _is_hub_id(source):
+        return source
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    raise CheckpointError(f"checkpoint file not found: {str(source)!r} (nearest existing folder: {str(parent)!r}); "
+                          "a Hugging Face repo id looks like 'facebook/VGGT-1B'")
 
 
 def download_from_hub(repo_id: str) -> Path:
@@ -94,17 +126,10 @@ def read_checkpoint(source: str | os.PathLike | Mapping[str, Any], map_location:
         return dict(source)
     if not isinstance(source, (str, os.PathLike)):
         raise TypeError(f"checkpoint must be a path, a Hugging Face repo id or a state dict; got {type(source).__name__}")
-    path = Path(source)
-    if not path.exists():
-        if isinstance(source, str) and _is_hub_id(source):
-            path = download_from_hub(source)
-        else:
-            raise CheckpointError(f"checkpoint file not found: {str(source)!r}")
-    if path.is_dir():
-        found = [path / n for n in HUB_FILENAMES if (path / n).exists()]
-        if not found:
-            raise CheckpointError(f"checkpoint folder {str(path)!r} holds none of {HUB_FILENAMES}")
-        path = found[0]
+    where = resolve_source(source)
+    path = download_from_hub(where) if isinstance(where, str) else where
+    if path.is_dir():  # a hub-style snapshot folder
+        path = next(path / n for n in HUB_FILENAMES if (path / n).exists())
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
         try:
@@ -115,12 +140,100 @@ def read_checkpoint(source: str | os.PathLike | Mapping[str, Any], map_location:
     try:
         obj = torch.load(str(path), map_location=map_location, weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"cannot read checkpoint {str(path)!r} with torch.load(weights_only=True) "
-                              f"(truncated, corrupt, or not a PyTorch file?): {type(e).__name__}: "
-                              f"{str(e).splitlines()[0] if str(e) else ''}") from e
+        raise CheckpointError(f"cannot read checkpoint {str(path)!r} with torch.load(weights_only=True): "
+                              f"{_torch_load_reason(e)}") from e
     if not isinstance(obj, Mapping):
         raise CheckpointError(f"checkpoint {str(path)!r} holds a {type(obj).__name__}, not a state dict")
     return dict(obj)
+
+
+def _torch_load_reason(e: BaseException) -> str:
+    """The informative line of a torch.load failure, without torch's advice to disable weights_only.
+
+    For a pickle that references code, torch names the blocked global ("Unsupported global: GLOBAL
+    os.system ..."): that line is kept. Its suggestions to pass ``weights_only=False`` (which would run
+    the pickle's code) are dropped.
+    """
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    keep = [ln for ln in lines if "GLOBAL" in ln or "Unsupported" in ln]
+    if not keep:
+        keep = [ln for ln in lines if "weights_only" not in ln and "WeightsUnpickler" not in ln][:1]
+    text = " ".join(keep)[:300] if keep else ""
+    hint = ("the file references Python code, which litevggt never runs; re-save the weights as a plain "
+            "state dict or .safetensors" if "GLOBAL" in text or "Unsupported" in text else
+            "truncated, corrupt, or not a PyTorch file?")
+    return f"{type(e).__name__}: {text} ({hint})" if text else f"{type(e).__name__} ({hint})"
+
+
+def check_finite(sd: Mapping[str, Tensor]) -> None:
+    """Raise CheckpointError naming the first floating-point entry (in checkpoint order) with NaN or inf."""
+    for k, v in sd.items():
+        if isinstance(v, Tensor) and v.is_floating_point() and v.device.type != "meta" and not bool(torch.isfinite(v).all()):
+            n = int((~torch.isfinite(v)).sum())
+            raise CheckpointError(f"checkpoint entry {k!r} has {n} non-finite values (NaN or inf) of {v.numel()}; "
+                                  "the file is corrupt or came from a diverged training run")
+
+
+def tensor_summary(sd: Mapping[str, Tensor]) -> dict[str, Any]:
+    """dtypes (entries and parameters per dtype) and the non-finite entries of a filtered state dict."""
+    dtypes: dict[str, dict[str, int]] = {}
+    bad: list[dict[str, Any]] = []
+    for k, v in sd.items():
+        d = dtypes.setdefault(str(v.dtype).replace("torch.", ""), {"entries": 0, "parameters": 0})
+        d["entries"] += 1
+        d["parameters"] += v.numel()
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            bad.append({"key": k, "non_finite": int((~torch.isfinite(v)).sum()), "numel": v.numel()})
+    return {"dtypes": dtypes, "non_finite": bad}
+
+
+# Which config flag turns each head on; a disabled head has no keys in the model.
+HEAD_FLAGS = {"camera_head": "enable_camera", "depth_head": "enable_depth", "point_head": "enable_point",
+              "track_head": "enable_track"}
+
+
+def drop_disabled_heads(model: nn.Module, sd: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, int]]:
+    """Remove the keys of heads that `model` has disabled, after checking them strictly.
+
+    A complete checkpoint (e.g. ``facebook/VGGT-1B``, with its 394 ``track_head`` keys) must load
+    into a model built without the track head. The dropped head's keys are compared, name for name
+    and shape for shape, with that head of the full architecture (so a checkpoint of another
+    architecture is still refused); strictness for everything the model keeps is unchanged.
+
+    Returns:
+        (the state dict without those keys, {head name: number of keys dropped}).
+    """
+    from .config import VGGTConfig
+
+    cfg = getattr(model, "config", None)
+    if not isinstance(cfg, VGGTConfig):
+        return dict(sd), {}
+    present = {h: [k for k in sd if k.startswith(h + ".")] for h, flag in HEAD_FLAGS.items() if not getattr(cfg, flag)}
+    present = {h: ks for h, ks in present.items() if ks}
+    if not present:
+        return dict(sd), {}
+    from .models.vggt import build_heads
+
+    with torch.device("meta"):
+        heads = {h: build_heads(cfg, only=h)[h] for h in present}
+    for h, keys in present.items():
+        ref = {f"{h}.{k}": v for k, v in heads[h].state_dict().items()}
+        missing = sorted(set(ref) - set(keys))
+        unexpected = sorted(set(keys) - set(ref))
+        mismatched = [f"{k}: checkpoint {tuple(sd[k].shape)} vs architecture {tuple(ref[k].shape)}"
+                      for k in keys if k in ref and sd[k].shape != ref[k].shape]
+        if missing or unexpected or mismatched:
+            parts = [f"missing ({len(missing)}): {_sample(missing, 4)}" if missing else "",
+                     f"unexpected ({len(unexpected)}): {_sample(unexpected, 4)}" if unexpected else "",
+                     f"shapes: {_sample(mismatched, 4)}" if mismatched else ""]
+            raise CheckpointError(f"checkpoint's {h} (disabled in this model, so its keys would be dropped) does not "
+                                  f"match the architecture: {'; '.join(p for p in parts if p)}. Pass the matching "
+                                  "VGGTConfig.")
+    dropped = {h: len(ks) for h, ks in present.items()}
+    out = {k: v for k, v in sd.items() if k.split(".", 1)[0] not in present}
+    for h, n in dropped.items():
+        logger.info("checkpoint: dropped the %d keys of the disabled %s (checked against the full architecture)", n, h)
+    return out, dropped
 
 
 def filter_checkpoint(sd: Mapping[str, Any]) -> tuple[dict[str, Tensor], FilterReport]:
@@ -194,11 +307,18 @@ def check_compatible(model: nn.Module, sd: Mapping[str, Tensor], strict: bool = 
 
 def load_into(model: nn.Module, source: str | os.PathLike | Mapping[str, Any], strict: bool = True,
               map_location: str | torch.device = "cpu") -> FilterReport:
-    """Read, filter, check, then load. The model is untouched if any check fails."""
+    """Read, filter, check, then load. The model is untouched if any check fails.
+
+    Checks, in order: the layout (:func:`filter_checkpoint`); the keys of heads the model disabled
+    (:func:`drop_disabled_heads`: checked against the full architecture, then dropped); keys, shapes and
+    dtypes (:func:`check_compatible`); finiteness of every weight (:func:`check_finite`).
+    """
     sd, report = filter_checkpoint(read_checkpoint(source, map_location=map_location))
     for note in report.notes():
         logger.info("checkpoint: %s", note)
+    sd, report.dropped_heads = drop_disabled_heads(model, sd)
     missing, unexpected = check_compatible(model, sd, strict=strict)
+    check_finite(sd)
     if missing:
         logger.warning("checkpoint: %d missing keys keep their initial values: %s", len(missing), _sample(missing))
     if unexpected:

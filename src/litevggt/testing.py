@@ -33,3 +33,24 @@ def randomize_weights(model: nn.Module, seed: int = 0) -> nn.Module:
             v = 0.5 * r
         p.copy_(v.to(p.dtype))
     return model
+
+
+@torch.no_grad()
+def set_constant_fov(model: nn.Module, fov_rad: float = 1.0) -> nn.Module:
+    """Make a random-weight model's camera head predict a fixed, finite field of view.
+
+    With random weights the head's field-of-view output (a ReLU) is often exactly 0, which makes
+    the focal length infinite and every export fail. Zeroing the last layer's field-of-view rows
+    and setting their bias to ``fov_rad / num_iterations`` gives exactly ``fov_rad`` for both
+    field-of-view outputs after the head's summed refinements. Used for the command line's
+    random-weight demo model only; a trained checkpoint is never touched.
+    """
+    head = getattr(model, "camera_head", None)
+    if head is None:
+        return model
+    if head.cfg.fl_act not in ("relu", "linear"):
+        raise ValueError(f"set_constant_fov supports the relu/linear field-of-view activation; got {head.cfg.fl_act!r}")
+    fc2 = head.pose_branch.fc2
+    fc2.weight[7:9].zero_()
+    fc2.bias[7:9].fill_(fov_rad / head.cfg.num_iterations)
+    return model

@@ -44,28 +44,17 @@ class VGGT(nn.Module):
     with query_points [B,N,2] (pixel x, y), track [B,S,N,2], vis [B,S,N], conf [B,S,N].
     """
 
-    def __init__(self, config: VGGTConfig | None = None) -> None:
+    def __init__(self, config: VGGTConfig | str | None = None) -> None:
         super().__init__()
+        if isinstance(config, str):
+            config = VGGTConfig.preset(config)  # "vggt-1b" | "tiny"; unknown names list the presets
         cfg = config or VGGTConfig()
         if not isinstance(cfg, VGGTConfig):
-            raise TypeError(f"config must be a VGGTConfig; got {type(cfg).__name__}")
+            raise TypeError(f"config must be a VGGTConfig or a preset name ('vggt-1b', 'tiny'); got {type(cfg).__name__}")
         self.config = cfg
-        dim_in = 2 * cfg.embed_dim
-        taps = cfg.intermediate_layer_idx
         self.aggregator = Aggregator(cfg)
-        self.camera_head = CameraHead(dim_in, cfg.camera) if cfg.enable_camera else None
-        dpt = dict(patch_size=cfg.patch_size, features=cfg.dpt.features, out_channels=cfg.dpt.out_channels,
-                   intermediate_layer_idx=taps, pos_embed=cfg.dpt.pos_embed)
-        self.point_head = DPTHead(dim_in, output_dim=4, activation="inv_log", conf_activation="expp1", **dpt) \
-            if cfg.enable_point else None
-        self.depth_head = DPTHead(dim_in, output_dim=2, activation="exp", conf_activation="expp1", **dpt) \
-            if cfg.enable_depth else None
-        t = cfg.track
-        self.track_head = TrackHead(dim_in, patch_size=cfg.patch_size, features=t.features, iters=t.iters,
-                                    predict_conf=t.predict_conf, stride=t.stride, corr_levels=t.corr_levels,
-                                    corr_radius=t.corr_radius, hidden_size=t.hidden_size,
-                                    out_channels=t.out_channels, intermediate_layer_idx=taps) \
-            if cfg.enable_track else None
+        for name, head in build_heads(cfg).items():  # camera, point, depth, track: upstream's key order
+            setattr(self, name, head)
 
     # ------------------------------------------------------------------ forward
     def run_aggregator(self, images: Tensor, **kwargs: Any) -> tuple[list[Tensor | None], int]:
@@ -76,12 +65,16 @@ class VGGT(nn.Module):
                 keep_all_layers: bool | None = None) -> dict[str, Any]:
         """Args:
             images: [S, 3, H, W] or [B, S, 3, H, W] RGB in [0, 1]; H, W multiples of the patch size.
+                Any floating dtype: images are cast to the model's parameter dtype (float64 -> float32).
             query_points: [N, 2] or [B, N, 2] pixel (x, y) in frame 0, for the track head.
             keep_all_layers: keep all aggregator outputs (upstream's memory use) for this call.
 
         In eval mode this runs under ``torch.inference_mode()``; call ``model.train()`` for gradients.
         """
         images = check_images(images, self.config.patch_size)
+        param = next(self.parameters(), None)
+        if param is not None and images.dtype != param.dtype:
+            images = images.to(param.dtype)  # e.g. float64 images for a float32 model: cast, not a torch error
         if query_points is not None:
             if self.track_head is None:
                 raise ValueError("query_points given but the track head is disabled (enable_track=False)")
@@ -139,6 +132,36 @@ class VGGT(nn.Module):
         model = cls(config, **kwargs)
         load_into(model, source, strict=strict, map_location=map_location)
         return finalize(model, device, fp8)
+
+
+def build_heads(cfg: VGGTConfig, only: str | None = None) -> dict[str, nn.Module | None]:
+    """The prediction heads of `cfg` by attribute name (None where disabled), in upstream's order.
+
+    Args:
+        only: build just this head (``"track_head"`` ...), whatever its ``enable_*`` flag says; used to
+            check a disabled head's checkpoint keys without building the rest of the model.
+    """
+    dim_in = 2 * cfg.embed_dim
+    taps = cfg.intermediate_layer_idx
+    dpt = dict(patch_size=cfg.patch_size, features=cfg.dpt.features, out_channels=cfg.dpt.out_channels,
+               intermediate_layer_idx=taps, pos_embed=cfg.dpt.pos_embed)
+    t = cfg.track
+    makers = {
+        "camera_head": (cfg.enable_camera, lambda: CameraHead(dim_in, cfg.camera)),
+        "point_head": (cfg.enable_point, lambda: DPTHead(dim_in, output_dim=4, activation="inv_log",
+                                                         conf_activation="expp1", **dpt)),
+        "depth_head": (cfg.enable_depth, lambda: DPTHead(dim_in, output_dim=2, activation="exp",
+                                                         conf_activation="expp1", **dpt)),
+        "track_head": (cfg.enable_track, lambda: TrackHead(
+            dim_in, patch_size=cfg.patch_size, features=t.features, iters=t.iters, predict_conf=t.predict_conf,
+            stride=t.stride, corr_levels=t.corr_levels, corr_radius=t.corr_radius, hidden_size=t.hidden_size,
+            out_channels=t.out_channels, intermediate_layer_idx=taps)),
+    }
+    if only is not None:
+        if only not in makers:
+            raise ValueError(f"unknown head {only!r}; expected one of {sorted(makers)}")
+        return {only: makers[only][1]()}
+    return {name: make() if enabled else None for name, (enabled, make) in makers.items()}
 
 
 def finalize(model: nn.Module, device: str | torch.device | None, fp8: str | None) -> nn.Module:

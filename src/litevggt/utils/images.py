@@ -281,7 +281,12 @@ def list_images(source: PathLike) -> List[Path]:
     path = Path(text).expanduser()
 
     if path.is_dir():
-        entries = [p for p in path.iterdir() if p.is_file()]
+        children = list(path.iterdir())
+        entries = [p for p in children if p.is_file()]
+        broken = sorted((p for p in children if p.is_symlink() and not p.exists()), key=lambda p: _natural_key(p.name))
+        if broken:  # dangling links and symlink loops: not silently ignored
+            logger.warning("list_images(%r): skipped %d link(s) that lead to no file (dangling or a symlink loop): %s",
+                           text, len(broken), ", ".join(p.name for p in broken[:10]))
         images = sorted((p for p in entries if _is_image(p)), key=lambda p: _natural_key(p.name))
         _warn_skipped(text, sorted((p for p in entries if not _is_image(p)), key=lambda p: _natural_key(p.name)))
         if not images:
@@ -366,6 +371,31 @@ class PreprocessInfo:
         x = (xy[..., 0] + ox + 0.5) / sx - 0.5
         y = (xy[..., 1] + oy + 0.5) / sy - 0.5
         return torch.stack((x, y), -1) if isinstance(xy, torch.Tensor) else np.stack((x, y), -1)
+
+    def intrinsics_to_original(self, K: np.ndarray) -> np.ndarray:
+        """Pinhole intrinsics ``[3, 3]`` of the processed image -> the same camera in the original image.
+
+        Pixel centres at integer coordinates on both sides: ``fx' = fx / sx``, ``cx' = (cx + ox + 0.5) / sx - 0.5``
+        with ``ox = crop_left - pad_left`` (and the same for y), so that a 3D point projected with the
+        returned matrix lands on :meth:`processed_to_original` of its processed-image pixel.
+        """
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"K must be [3, 3]; got {K.shape}")
+        sy, sx = self.scale_hw
+        out = K.copy()
+        out[0, 0], out[0, 1] = K[0, 0] / sx, K[0, 1] / sx
+        out[1, 1] = K[1, 1] / sy
+        out[0, 2] = (K[0, 2] + self.crop_left - self.pad_left + 0.5) / sx - 0.5
+        out[1, 2] = (K[1, 2] + self.crop_top - self.pad_top + 0.5) / sy - 0.5
+        return out
+
+    def original_region(self) -> Tuple[float, float, float, float]:
+        """``(x0, y0, x1, y1)``: the part of the original image the model saw, as pixel-edge coordinates
+        (the whole image is ``(0, 0, W, H)``; a centre crop of a portrait gives ``y0 > 0``, ``y1 < H``)."""
+        sy, sx = self.scale_hw
+        h, w = self.content_hw
+        return (self.crop_left / sx, self.crop_top / sy, (self.crop_left + w) / sx, (self.crop_top + h) / sy)
 
     def original_to_processed(self, xy: ImageLike) -> ImageLike:
         """Map pixel coordinates ``[..., 2]`` (x, y) in the original image to the output."""
