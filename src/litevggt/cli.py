@@ -7,12 +7,16 @@ Exit codes: 0 success, 2 bad usage or input (one clear line, no traceback; ``--d
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -26,19 +30,82 @@ class UserError(Exception):
     """A mistake in the command line or its inputs: reported in one line with exit code 2."""
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived; raised from the signal handler so that every ``finally`` runs."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@dataclass
+class RunContext:
+    """What `main` needs to know about a run to report an interruption truthfully."""
+
+    results: "ResultDir | None" = None
+
+
+# ---------------------------------------------------------------------------------------- flags
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}; got {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}; got {v}")
+        return v
+    return parse
+
+
+def _percentile(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a percentile in [0, 100); got {text!r}") from None
+    if not 0.0 <= v < 100.0:
+        raise argparse.ArgumentTypeError(f"must be a percentile in [0, 100) (the share of lowest-confidence "
+                                         f"pixels dropped); got {v:g}")
+    return v
+
+
+def _resolution(text: str) -> int:
+    v = _int_at_least(14)(text)
+    if v % 14:
+        raise argparse.ArgumentTypeError(f"must be a multiple of the patch size 14; got {v} (try {max(14, round(v / 14) * 14)})")
+    return v
+
+
 # ---------------------------------------------------------------------------------------- inputs
-def resolve_frames(source: str, stride: int, max_frames: int | None, work: Path) -> list[Path]:
+@dataclass
+class FramePlan:
+    """What INPUT will give, known before any image is decoded (except the first, for its size)."""
+
+    paths: list[Path]  # image files; for a video, filled by `materialise`
+    video: Path | None = None
+    count: int = 0
+    first_hw: tuple[int, int] | None = None  # original (H, W) of the first frame
+
+
+def plan_frames(source: str, stride: int, max_frames: int | None) -> FramePlan:
     """Image paths for INPUT (folder, glob, list file or video), after --stride and --max-frames."""
-    from .utils.images import list_images
+    from .utils.images import list_images, load_image
 
     path = Path(source)
     if path.is_file() and path.suffix.lower() in VIDEO_EXTS:
-        paths = extract_video_frames(path, stride, max_frames, work)
-        stride = 1
-    else:
-        paths = list_images(source)
-    if stride < 1:
-        raise UserError(f"--stride must be >= 1; got {stride}")
+        import cv2
+
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise UserError(f"cannot open video {str(path)!r} with OpenCV")
+        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        hw = (int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)))
+        cap.release()
+        count = -(-total // stride) if total > 0 else 0
+        if max_frames is not None and count:
+            count = min(count, max_frames)
+        return FramePlan([], video=path, count=count, first_hw=hw if min(hw) > 0 else None)
+    paths = list_images(source)
     picked = paths[::stride]
     if stride > 1:
         logger.info("--stride %d: using %d of %d frames", stride, len(picked), len(paths))
@@ -46,7 +113,8 @@ def resolve_frames(source: str, stride: int, max_frames: int | None, work: Path)
         logger.warning("--max-frames %d: skipping the last %d frames (%s ... %s)", max_frames,
                        len(picked) - max_frames, picked[max_frames].name, picked[-1].name)
         picked = picked[:max_frames]
-    return picked
+    first = load_image(picked[0])  # one decode, for the memory estimate before the run
+    return FramePlan(picked, count=len(picked), first_hw=tuple(first.shape[:2]))
 
 
 def extract_video_frames(video: Path, stride: int, max_frames: int | None, work: Path) -> list[Path]:
@@ -64,7 +132,8 @@ def extract_video_frames(video: Path, stride: int, max_frames: int | None, work:
                 break
             if i % stride == 0:
                 p = work / f"frame_{i:06d}.png"
-                cv2.imwrite(str(p), frame)
+                if not cv2.imwrite(str(p), frame):
+                    raise OSError(f"cannot write the extracted video frame {str(p)!r}")
                 out.append(p)
                 if max_frames is not None and len(out) >= max_frames:
                     logger.warning("--max-frames %d reached; the rest of the video is not used", max_frames)
@@ -78,11 +147,124 @@ def extract_video_frames(video: Path, stride: int, max_frames: int | None, work:
     return out
 
 
-def check_out_dir(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise UserError(f"output folder {str(out)!r} is not empty; pass --overwrite to replace its results")
+def processed_hw(original_hw: tuple[int, int], resolution: int, patch: int = 14) -> tuple[int, int]:
+    """(H, W) of an image of `original_hw` after crop-mode preprocessing (width = resolution)."""
+    h0, w0 = original_hw
+    h = max(patch, round(h0 * resolution / w0 / patch) * patch)
+    return min(h, resolution), resolution
+
+
+# ---------------------------------------------------------------------------------------- output folder
+RESULT_MARKER = "summary.json"
+
+
+def _is_litevggt_result(folder: Path) -> bool:
+    try:
+        return "litevggt_version" in json.loads((folder / RESULT_MARKER).read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
+class ResultDir:
+    """The output folder, written as one result set.
+
+    Everything is written into a fresh hidden sibling folder (``.NAME.litevggt-new-*``); `commit`
+    swaps it in with two renames (signals blocked in between). So an interrupted or failed run
+    leaves the previous state untouched, and ``--overwrite`` replaces the previous result set as a
+    whole (no stale frames, no ``*.tmp-*`` files of interrupted runs). A non-empty folder that is
+    not a litevggt result (no ``summary.json`` of ours) is never replaced.
+    """
+
+    def __init__(self, out: Path, overwrite: bool) -> None:
+        self.out = out
+        self.staging: Path | None = None
+        self.committed = False
+        if out.exists() and not out.is_dir():
+            raise UserError(f"--out {str(out)!r} exists and is not a folder")
+        self.had_previous = out.is_dir() and any(out.iterdir())
+        if self.had_previous and not overwrite:
+            raise UserError(f"output folder {str(out)!r} is not empty; pass --overwrite to replace its results")
+        if self.had_previous and not _is_litevggt_result(out):
+            raise UserError(f"output folder {str(out)!r} holds files that are not a litevggt result (no {RESULT_MARKER} "
+                            "written by litevggt); --overwrite replaces only earlier results: pick another --out")
+
+    def check_inputs(self, paths: Sequence[Path]) -> None:
+        """Refuse an --out that holds the input images (the swap would remove them)."""
+        out = self.out.resolve()
+        for p in paths:
+            if out == p.resolve().parent or out in p.resolve().parents:
+                raise UserError(f"--out {str(self.out)!r} contains the input image {str(p)!r}; choose a folder "
+                                "outside the inputs")
+
+    def prepare(self, need_bytes: int) -> None:
+        """Create the staging folder, probe that the results can be written and swapped in, check free space."""
+        parent = self.out.absolute().parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.litevggt-new-", dir=parent))
+            probe = self.staging / ".probe"
+            probe.write_bytes(b"0" * 4096)
+            probe.unlink()
+            if self.out.exists():  # an immutable or foreign-owned folder cannot be swapped: find out now
+                moved = self.staging.with_name(self.staging.name.replace("-new-", "-probe-"))
+                with _signals_blocked():
+                    os.rename(self.out, moved)
+                    os.rename(moved, self.out)
+        except OSError as e:
+            self.abort()
+            where = e.filename or self.out
+            raise UserError(f"cannot write the results to --out {str(self.out)!r}: {e.strerror or e} ({where})") from e
+        free = shutil.disk_usage(self.staging).free
+        if need_bytes > free:
+            self.abort()
+            raise UserError(f"the results need about {need_bytes / 2**20:.0f} MiB but only {free / 2**20:.0f} MiB are free "
+                            f"at {str(parent)!r}; free some space, choose another --out, or use --max-frames")
+
+    def commit(self) -> None:
+        assert self.staging is not None
+        backup = self.staging.with_name(self.staging.name.replace("-new-", "-old-"))
+        with _signals_blocked():
+            if self.out.exists():
+                os.rename(self.out, backup)
+            os.rename(self.staging, self.out)
+            self.committed = True
+        self.staging = None
+        shutil.rmtree(backup, ignore_errors=True)
+
+    def abort(self) -> None:
+        if self.staging is not None:
+            shutil.rmtree(self.staging, ignore_errors=True)
+            self.staging = None
+
+    def state(self) -> str:
+        if self.committed:
+            return f"the new results in {str(self.out)!r} are complete"
+        if self.had_previous:
+            return f"{str(self.out)!r} still holds the previous results, unchanged"
+        return f"nothing was written to {str(self.out)!r}"
+
+
+@contextlib.contextmanager
+def _signals_blocked():
+    """Hold SIGINT/SIGTERM for a few renames (delivered right after), where the platform allows."""
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    can = hasattr(signal, "pthread_sigmask")
+    if can:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        if can:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def output_bytes(S: int, H: int, W: int, conf_threshold: float, sparse_per_frame: int) -> int:
+    """Upper estimate of what `write_outputs` writes for S frames of H x W (for the free-space check)."""
+    px = S * H * W
+    maps = px * (4 + 4 + 2) + S * 1024  # depth .npy, conf .npy, 16-bit preview, sidecar JSON
+    dense = int(px * (1 - conf_threshold / 100)) * 15 + 1024  # PLY: xyz float32 + rgb
+    sparse = S * sparse_per_frame * 64 + S * 512  # binary COLMAP: point record + track, image records
+    return int(1.1 * (maps + dense + sparse)) + (1 << 20)
 
 
 def pick_device(name: str):
@@ -109,10 +291,18 @@ def load_config(spec: str | None, have_ckpt: bool):
     if spec in ("vggt-1b", "tiny"):
         return VGGTConfig.preset(spec)
     p = Path(spec)
-    if not p.exists():
+    if not p.is_file():
         raise UserError(f"--config {spec!r} is neither a preset (vggt-1b, tiny) nor a JSON file")
-    data = json.loads(p.read_text())
-    return VGGTConfig.from_upstream(data) if "modules" in data else VGGTConfig.from_dict(data)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"--config {spec!r} is not a JSON file ({e})") from e
+    if not isinstance(data, dict):
+        raise UserError(f"--config {spec!r} must hold a JSON object; got {type(data).__name__}")
+    try:
+        return VGGTConfig.from_upstream(data) if "modules" in data else VGGTConfig.from_dict(data)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"--config {spec!r} is not a valid VGGTConfig: {e}") from e
 
 
 def available_memory(device) -> int | None:
@@ -130,13 +320,13 @@ def available_memory(device) -> int | None:
 
 
 # ---------------------------------------------------------------------------------------- reconstruct
-def reconstruct(args: argparse.Namespace) -> dict:
+def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
+    """Check everything that can be checked, run the model, write the result set (see the README)."""
     import torch
 
     from . import __version__
-    from .checkpoint import CheckpointError
+    from .checkpoint import CheckpointError, resolve_source
     from .costs import activation_bytes
-    from .lite import LiteVGGT
     from .merge import MergeConfig
     from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri
@@ -144,106 +334,180 @@ def reconstruct(args: argparse.Namespace) -> dict:
 
     from tqdm import tqdm
 
-    out = Path(args.out)
-    check_out_dir(out, args.overwrite)
-    timing: dict[str, float] = {}
-    bar = tqdm(total=4, desc="reconstruct", unit="stage", leave=False,
-               disable=True if getattr(args, "quiet", False) else None)  # None: only on a terminal
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="litevggt-") as tmp:
-        paths = resolve_frames(args.input, args.stride, args.max_frames, Path(tmp) / "video")
-        if args.resolution % 14:
-            raise UserError(f"--resolution must be a multiple of 14; got {args.resolution}")
-        images, infos = load_and_preprocess_images_with_info(paths, mode="crop", target_size=args.resolution)
-    distinct = sorted({tuple(i.resized_hw) for i in infos})
-    if len(distinct) > 1 and not args.pad_mixed:
-        raise UserError(f"the {len(paths)} images have {len(distinct)} different sizes after resizing "
-                        f"({', '.join(f'{h}x{w}' for h, w in distinct[:4])}); pass --pad-mixed to pad them to one "
-                        "size (white borders, as upstream) or use images from one camera")
-    timing["load_s"] = time.perf_counter() - t0
-    bar.set_postfix_str(f"loaded {len(paths)} images")
-    bar.update()
-    device = pick_device(args.device)
+    ctx = ctx or RunContext()
+    t_start = time.perf_counter()
+    # 1. flags, output folder, configuration and checkpoint source: no image is read yet
+    results = ResultDir(Path(args.out), args.overwrite)
     have_ckpt = args.ckpt is not None
+    if have_ckpt:
+        try:
+            resolve_source(args.ckpt)
+        except CheckpointError as e:
+            raise UserError(str(e)) from e
     cfg = load_config(args.config, have_ckpt)
     if args.no_points_head:
         cfg = cfg.replace(enable_point=False)
-    cfg = cfg.replace(enable_track=False)
-    S, _, H, W = images.shape
-    need = activation_bytes(cfg, S, H, W, None if args.merge == "none" else MergeConfig())
-    need += _param_bytes(cfg)
+    cfg = cfg.replace(enable_track=False)  # the track head's keys are checked, then dropped, at load
+    if not (cfg.enable_camera and cfg.enable_depth):
+        raise UserError("reconstruct needs the camera and depth heads; the configuration disables "
+                        + ("the camera head" if not cfg.enable_camera else "the depth head"))
+    device = pick_device(args.device)
+    merge = {"ga": MergeConfig(), "naive": MergeConfig.naive(), "none": MergeConfig.none()}[args.merge]
+
+    with tempfile.TemporaryDirectory(prefix="litevggt-") as tmp:
+        # 2. inputs: names and count, and the first image's size
+        plan = plan_frames(args.input, args.stride, args.max_frames)
+        results.check_inputs(plan.paths)
+        S = plan.count
+        if plan.first_hw is not None and S:
+            H, W = (args.resolution, args.resolution) if args.pad_mixed else processed_hw(plan.first_hw, args.resolution)
+            _check_memory(cfg, merge, S, H, W, device, activation_bytes)
+            need = output_bytes(S, H, W, args.conf_threshold, args.sparse_points_per_frame)
+        else:
+            need = 1 << 20
+        results.prepare(need)
+        ctx.results = results
+        try:
+            # 3. the model: checkpoint read and checked (keys, shapes, finiteness) before any image is loaded
+            bar = tqdm(total=4, desc="reconstruct", unit="stage", leave=False,
+                       disable=True if args.quiet else None)  # None: only on a terminal
+            t0 = time.perf_counter()
+            model = build_model(cfg, merge, args.ckpt, device, args.fp8)
+            fp8_used = getattr(model, "_cli_fp8", "off")
+            timing = {"model_s": time.perf_counter() - t0}
+            bar.set_postfix_str("model ready")
+            bar.update()
+            # 4. images
+            t0 = time.perf_counter()
+            paths = plan.paths if plan.video is None else \
+                extract_video_frames(plan.video, args.stride, args.max_frames, Path(tmp) / "video")
+            images, infos = load_and_preprocess_images_with_info(paths, mode="crop", target_size=args.resolution)
+            distinct = sorted({tuple(i.content_hw) for i in infos})
+            if len(distinct) > 1 and not args.pad_mixed:
+                raise UserError(f"the {len(paths)} images have {len(distinct)} different sizes after resizing "
+                                f"({', '.join(f'{h}x{w}' for h, w in distinct[:4])}); pass --pad-mixed to pad them to "
+                                "one size (white borders, as upstream) or use images from one camera")
+            S, _, H, W = images.shape
+            _check_memory(cfg, merge, S, H, W, device, activation_bytes)  # exact sizes now; still before the run
+            timing["load_s"] = time.perf_counter() - t0
+            bar.set_postfix_str(f"loaded {S} images")
+            bar.update()
+            # 5. inference
+            t0 = time.perf_counter()
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats(device)
+            with autocast_for(device):
+                pred = model(images.to(device))
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            timing["inference_s"] = time.perf_counter() - t0
+            bar.set_postfix_str("inference done")
+            bar.update()
+            stats = model.last_merge_stats
+            names = [p.name for p in paths]
+            _check_fov(pred["pose_enc"][0], names)
+            # 6. export into the staging folder, then swap it in
+            t0 = time.perf_counter()
+            # float64 so that the rotations are orthonormal to ~1e-15 (COLMAP stores quaternions)
+            extr, intr = pose_encoding_to_extri_intri(pred["pose_enc"].double().cpu(), (H, W))
+            result = {
+                "images": images.permute(0, 2, 3, 1).numpy(),  # [S, H, W, 3]
+                "extrinsics": extr[0].numpy(), "intrinsics": intr[0].numpy(),
+                "depth": pred["depth"][0, ..., 0].float().cpu().numpy(),
+                "depth_conf": pred["depth_conf"][0].float().cpu().numpy(),
+            }
+            exported = write_outputs(results.staging, result, names, infos, args)
+            timing["export_s"] = time.perf_counter() - t0
+            timing["total_s"] = time.perf_counter() - t_start
+            bar.update()
+            bar.close()
+            summary = {
+                "litevggt_version": __version__, "torch_version": torch.__version__,
+                "input": {"source": str(args.input), "frames": S, "names": names,
+                          "colmap_names": exported["colmap_names"], "image_hw": [H, W],
+                          "original_hw": [list(i.original_hw) for i in infos]},
+                "model": {"checkpoint": args.ckpt, "random_weights": not have_ckpt, "config": args.config or
+                          ("vggt-1b" if have_ckpt else "tiny"), "device": str(device),
+                          "checkpoint_notes": getattr(getattr(model, "_checkpoint_report", None), "notes", list)()},
+                "merge": {"method": merge.method, "config": dict(merge.__dict__)},
+                "fp8": fp8_used,
+                "cameras": args.cameras,
+                "points": {"dense": exported["dense_points"], "sparse": exported["sparse_points"],
+                           "sparse_per_frame_budget": args.sparse_points_per_frame,
+                           "conf_threshold": args.conf_threshold},
+                "colmap_format": args.colmap_format,
+                "timing_s": timing,
+                "peak_memory_mib": _peak_memory_mib(device),
+                "tokens": stats.to_dict() if stats is not None else None,
+                "files": sorted(str(p.relative_to(results.staging)) for p in results.staging.rglob("*") if p.is_file())
+                + [RESULT_MARKER],
+            }
+            _atomic_json(results.staging / RESULT_MARKER, summary)
+            results.commit()
+        finally:
+            results.abort()  # no-op after commit
+    return summary
+
+
+def _check_memory(cfg, merge, S: int, H: int, W: int, device, activation_bytes) -> None:
+    need = activation_bytes(cfg, S, H, W, None if merge.method == "none" else merge) + _param_bytes(cfg)
     free = available_memory(device)
     if free is not None and need > free:
         raise UserError(f"estimated peak memory {need / 2**30:.1f} GiB for {S} frames at {H}x{W} exceeds the "
                         f"{free / 2**30:.1f} GiB free on {device}; use --max-frames, --stride, a lower --resolution "
                         "or --merge ga")
-    t0 = time.perf_counter()
-    merge = {"ga": MergeConfig(), "naive": MergeConfig.naive(), "none": MergeConfig.none()}[args.merge]
-    if have_ckpt:
+
+
+def _check_fov(pose_enc, names: list[str]) -> None:
+    """Refuse cameras with a non-positive or non-finite field of view (infinite focal), naming the frames."""
+    import torch
+
+    fov = pose_enc[..., 7:9].float().cpu()  # [S, 2] (fov_h, fov_w)
+    bad = (~torch.isfinite(fov) | (fov <= 0)).any(-1).nonzero().flatten().tolist()
+    if bad:
+        shown = ", ".join(f"{names[i]!r} (fov {fov[i, 0]:.3g}, {fov[i, 1]:.3g} rad)" for i in bad[:4])
+        raise UserError(f"the model predicted a field of view <= 0 or not finite for {len(bad)} of {len(names)} frames "
+                        f"({shown}{', ...' if len(bad) > 4 else ''}): their focal length would be infinite. The "
+                        "checkpoint does not fit these images (or has random weights)")
+
+
+def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
+    """LiteVGGT from a checkpoint (strict; disabled heads dropped after a check) or the random demo model."""
+    import torch
+
+    from .checkpoint import CheckpointError
+    from .lite import LiteVGGT
+    from .testing import set_constant_fov
+
+    if ckpt is not None:
         try:
-            model = LiteVGGT.from_vggt(args.ckpt, merge=merge, config=cfg)
+            model = LiteVGGT.from_vggt(ckpt, merge=merge, config=cfg, fp8="off")
         except CheckpointError as e:
-            raise UserError(str(e)) from e
+            msg = str(e)
+            if "point_head" in msg and "missing keys" in msg and cfg.enable_point:
+                msg += " (a checkpoint without the point head loads with --no-points-head)"
+            raise UserError(msg) from e
         except ImportError as e:
             raise UserError(str(e)) from e
     else:
-        logger.warning("no --ckpt: using RANDOM weights (%s config); the geometry is meaningless. Get the real "
-                       "model with --ckpt %s (needs internet or a downloaded model.pt: "
-                       "https://huggingface.co/%s/resolve/main/model.pt)", args.config or "tiny", DEFAULT_CKPT, DEFAULT_CKPT)
+        logger.warning("no --ckpt: using RANDOM weights (tiny config, field of view fixed at 1 rad); the geometry "
+                       "is meaningless. Get the real model with --ckpt %s (needs internet or a downloaded model.pt: "
+                       "https://huggingface.co/%s/resolve/main/model.pt)", DEFAULT_CKPT, DEFAULT_CKPT)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(0)
-            model = LiteVGGT(cfg, merge)
+            model = set_constant_fov(LiteVGGT(cfg, merge))
     model = model.to(device).eval()
-    fp8_used = "off"
-    if args.fp8 != "off":
+    model._cli_fp8 = "off"
+    if fp8 != "off":
         try:
             from .quant import apply_fp8
         except ImportError as e:
-            raise UserError(f"--fp8 {args.fp8}: FP8 support is not available in this build ({e})") from e
+            raise UserError(f"--fp8 {fp8}: FP8 support is not available in this build ({e})") from e
         try:
-            fp8_used = apply_fp8(model, args.fp8)
+            model._cli_fp8 = apply_fp8(model, fp8)
         except (ImportError, ValueError) as e:
-            raise UserError(f"--fp8 {args.fp8}: {e}") from e
-    timing["model_s"] = time.perf_counter() - t0
-    bar.set_postfix_str("model ready")
-    bar.update()
-    t0 = time.perf_counter()
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    with autocast_for(device):
-        pred = model(images.to(device))
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    timing["inference_s"] = time.perf_counter() - t0
-    bar.set_postfix_str("inference done")
-    bar.update()
-    stats = model.last_merge_stats
-    t0 = time.perf_counter()
-    # float64 so that the rotations are orthonormal to ~1e-15 (COLMAP stores quaternions)
-    extr, intr = pose_encoding_to_extri_intri(pred["pose_enc"].double().cpu(), (H, W))
-    result = {
-        "images": images.permute(0, 2, 3, 1).numpy(),  # [S, H, W, 3]
-        "extrinsics": extr[0].cpu().double().numpy(), "intrinsics": intr[0].cpu().double().numpy(),
-        "depth": pred["depth"][0, ..., 0].float().cpu().numpy(), "depth_conf": pred["depth_conf"][0].float().cpu().numpy(),
-    }
-    names = [p.name for p in paths]
-    write_outputs(out, result, names, (H, W), args.conf_threshold, args.overwrite)
-    timing["export_s"] = time.perf_counter() - t0
-    bar.update()
-    bar.close()
-    summary = {
-        "litevggt_version": __version__, "torch_version": torch.__version__,
-        "input": {"source": str(args.input), "frames": S, "names": names, "image_hw": [H, W]},
-        "model": {"checkpoint": args.ckpt, "random_weights": not have_ckpt, "config": args.config or
-                  ("vggt-1b" if have_ckpt else "tiny"), "device": str(device)},
-        "merge": {"method": merge.method, "config": {k: v for k, v in merge.__dict__.items()}},
-        "fp8": fp8_used,
-        "timing_s": timing,
-        "peak_memory_mib": _peak_memory_mib(device),
-        "tokens": stats.to_dict() if stats is not None else None,
-    }
-    _atomic_json(out / "summary.json", summary)
-    return summary
+            raise UserError(f"--fp8 {fp8}: {e}") from e
+    return model
 
 
 def _param_bytes(cfg) -> int:
@@ -271,28 +535,52 @@ def _atomic_json(path: Path, data: Any) -> None:
         f.write(json.dumps(data, indent=1, default=str))
 
 
-def write_outputs(out: Path, r: dict, names: list[str], hw: tuple[int, int], conf_threshold: float, overwrite: bool) -> None:
-    """points.ply, sparse/0 (COLMAP text), cameras.json and depth/ into `out`, each file atomically."""
+def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], args: argparse.Namespace) -> dict:
+    """points.ply, sparse/0 (COLMAP), cameras.json and depth/ into `out`, each file atomically.
+
+    Cameras are written for the original photos (``--cameras original``, the default: the resize,
+    crop and padding undone, so COLMAP / gsplat / nerfstudio can use the photos as they are) or for
+    the model's input (``--cameras model``); cameras.json records both, the photo region the model
+    saw, and the original file names (COLMAP's are sanitised: no whitespace, unique).
+    """
     import numpy as np
 
-    from .io import points_from_depth, write_cameras_json, write_colmap_model, write_depth, write_ply
+    from .io import colmap_image_names, points_from_depth, write_cameras_json, write_colmap_model, write_depth, write_ply
 
-    out.mkdir(parents=True, exist_ok=True)
     colors_src = (np.clip(r["images"], 0, 1) * 255).round().astype(np.uint8)
-    pts, cols = points_from_depth(r["depth"], r["extrinsics"], r["intrinsics"], colors_src, conf=r["depth_conf"],
-                                  conf_threshold=conf_threshold)
+    E, K_model = r["extrinsics"], r["intrinsics"]
+    S, H, W = r["depth"].shape
+    pts, cols = points_from_depth(r["depth"], E, K_model, colors_src, conf=r["depth_conf"],
+                                  conf_threshold=args.conf_threshold)
     write_ply(out / "points.ply", pts, cols)
-    write_colmap_model(out / "sparse" / "0", r["extrinsics"], r["intrinsics"], hw, names, pts, cols)
-    write_cameras_json(out / "cameras.json", r["extrinsics"], r["intrinsics"], names, hw)
+    sp, sc = points_from_depth(r["depth"], E, K_model, colors_src, conf=r["depth_conf"],
+                               conf_threshold=args.conf_threshold, max_points_per_frame=args.sparse_points_per_frame)
+    colmap_names = colmap_image_names(names)
+    K_orig = np.stack([info.intrinsics_to_original(K_model[i]) for i, info in enumerate(infos)])  # [S, 3, 3]
+    orig_hw = np.array([info.original_hw for info in infos])  # [S, 2]
+    if args.cameras == "original":
+        K_out, hw_out = K_orig, orig_hw
+    else:
+        K_out, hw_out = K_model, np.array([[H, W]] * S)
+    write_colmap_model(out / "sparse" / "0", E, K_out, hw_out, colmap_names, sp, sc,
+                       binary=args.colmap_format == "bin")
+    extra = [{"original_name": names[i], "colmap_name": colmap_names[i],
+              "original_hw": [int(v) for v in orig_hw[i]], "original_intrinsics": K_orig[i].tolist(),
+              "model_hw": [H, W], "model_intrinsics": K_model[i].tolist(),
+              "model_region": list(info.original_region())} for i, info in enumerate(infos)]
+    meta = {"cameras_for": args.cameras,
+            "model_region": "x0, y0, x1, y1: the part of the original photo the model saw (pixel edges)",
+            "depth_maps": "depth/ and conf/ are at the model's resolution (model_hw): use model_intrinsics with them"}
+    write_cameras_json(out / "cameras.json", E, K_out, names, hw_out, frame_extra=extra, meta=meta)
     write_depth(out, names, r["depth"], r["depth_conf"])  # depth/NAME.npy + .png, conf/NAME.npy
+    return {"colmap_names": colmap_names, "dense_points": int(len(pts)), "sparse_points": int(len(sp))}
 
 
 # ---------------------------------------------------------------------------------------- demo / info
-def demo(args: argparse.Namespace) -> dict:
+def demo(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
     from .data.synthetic import render_scene, write_image_folder
 
-    out = Path(args.out)
-    check_out_dir(out, args.overwrite)
+    ResultDir(Path(args.out), args.overwrite)  # refuse a taken folder before rendering
     scene_dir = Path(tempfile.mkdtemp(prefix="litevggt-demo-"))
     try:
         logger.info("rendering the bundled default scene (%d frames, textured room)", args.frames)
@@ -304,85 +592,154 @@ def demo(args: argparse.Namespace) -> dict:
         for k, v in dict(stride=1, max_frames=None, merge="ga", fp8="off", no_points_head=False, pad_mixed=False).items():
             if not hasattr(ns, k):
                 setattr(ns, k, v)
-        return reconstruct(ns)
+        return reconstruct(ns, ctx)
     finally:
         shutil.rmtree(scene_dir, ignore_errors=True)
 
 
-def info(args: argparse.Namespace) -> dict:
-    from .checkpoint import check_compatible, filter_checkpoint, read_checkpoint, CheckpointError
-    from .config import VGGTConfig
-    from .models.vggt import VGGT
+def describe_checkpoint(source: str, config: str | None = None, no_points_head: bool = False) -> dict:
+    """What `litevggt info` prints: layout, dtypes, non-finite entries, the matching architecture, and
+    whether ``reconstruct`` accepts it (the same checks, in the same code, as ``reconstruct`` runs)."""
     import torch
 
-    raw = read_checkpoint(args.ckpt)
+    from .checkpoint import (HEAD_FLAGS, CheckpointError, check_compatible, check_finite, drop_disabled_heads,
+                             filter_checkpoint, read_checkpoint, tensor_summary)
+    from .config import VGGTConfig
+    from .models.vggt import VGGT
+
+    raw = read_checkpoint(source)
     sd, report = filter_checkpoint(raw)
-    n_params = sum(v.numel() for v in sd.values() if hasattr(v, "numel"))
-    res: dict[str, Any] = {"checkpoint": str(args.ckpt), "entries": len(raw), "parameters": n_params,
-                           "layout": report.layout, "notes": report.notes()}
+    res: dict[str, Any] = {"checkpoint": str(source), "entries": len(raw),
+                           "parameters": sum(v.numel() for v in sd.values()), "layout": report.layout,
+                           "notes": report.notes(), **tensor_summary(sd)}
     cam = sd.get("aggregator.camera_token")
     res["embed_dim"] = int(cam.shape[-1]) if cam is not None else None
     res["depth"] = len({k.split(".")[2] for k in sd if k.startswith("aggregator.frame_blocks.")})
-    res["heads"] = sorted({k.split(".")[0] for k in sd if k.endswith("_head") or "_head." in k})
-    matched = None
-    for name in ("vggt-1b", "tiny"):
-        cfg = VGGTConfig.preset(name)
+    heads = sorted({k.split(".")[0] for k in sd if k.split(".")[0] in HEAD_FLAGS})
+    res["heads"] = heads
+    candidates = [(config, load_config(config, True))] if config else [(n, VGGTConfig.preset(n)) for n in ("vggt-1b", "tiny")]
+    res["architecture"] = "unknown (matches neither the vggt-1b nor the tiny preset)" if not config else \
+        f"does not match --config {config}"
+    errors = []
+    for name, base in candidates:
+        cfg = base.replace(**{flag: h in heads for h, flag in HEAD_FLAGS.items()})
         with torch.device("meta"):
             m = VGGT(cfg)
         try:
-            missing, unexpected = check_compatible(m, sd, strict=False)
-        except CheckpointError:
+            check_compatible(m, sd, strict=True)
+        except CheckpointError as e:
+            errors.append(f"{name}: {e}")
             continue
         res["architecture"] = name
-        res["missing_keys"], res["unexpected_keys"] = missing, unexpected
-        matched = name
+        res["missing_keys"], res["unexpected_keys"] = [], []
+        # exactly reconstruct's load path: disabled heads dropped after a check, strict keys, finiteness
+        rcfg = base.replace(enable_track=False, enable_point=base.enable_point and not no_points_head)
+        with torch.device("meta"):
+            rm = VGGT(rcfg)
+        try:
+            if not (rcfg.enable_camera and rcfg.enable_depth):
+                raise CheckpointError("reconstruct needs the camera and depth heads")
+            kept, dropped = drop_disabled_heads(rm, sd)
+            check_compatible(rm, kept, strict=True)
+            check_finite(kept)
+            res["reconstruct"] = {"accepted": True, "dropped_heads": dropped}
+        except CheckpointError as e:
+            msg = str(e)
+            if "point_head" in msg and not no_points_head:
+                msg += " (loads with --no-points-head)"
+            res["reconstruct"] = {"accepted": False, "reason": msg}
         break
-    if matched is None:
-        res["architecture"] = "unknown (matches neither the vggt-1b nor the tiny preset)"
+    else:
+        res["reconstruct"] = {"accepted": False, "reason": "; ".join(errors)[:2000]}
+    return res
+
+
+def info(args: argparse.Namespace) -> dict:
+    from .checkpoint import CheckpointError
+
+    try:
+        res = describe_checkpoint(args.ckpt, args.config, args.no_points_head)
+    except CheckpointError as e:
+        raise UserError(str(e)) from e
     print(json.dumps(res, indent=1))
     return res
 
 
 # ---------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="litevggt", description="Fast VGGT reconstruction with LiteVGGT token merging.")
-    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    ap.add_argument("--quiet", action="store_true", help="no progress output")
-    ap.add_argument("--debug", action="store_true", help="show tracebacks")
+    # --verbose/--quiet/--debug are accepted before and after the subcommand (SUPPRESS keeps the
+    # subcommand's parser from resetting a flag given before it).
+    glob = argparse.ArgumentParser(add_help=False)
+    glob.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
+    glob.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress output")
+    glob.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+    ap = argparse.ArgumentParser(prog="litevggt", parents=[glob],
+                                 description="Fast VGGT reconstruction with LiteVGGT token merging.")
     sub = ap.add_subparsers(dest="command", required=True)
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--out", required=True, help="output folder")
-        p.add_argument("--ckpt", help=f"checkpoint path or Hugging Face repo id (e.g. {DEFAULT_CKPT}); "
+        p.add_argument("--out", required=True, help="output folder (written as a whole: see --overwrite)")
+        p.add_argument("--ckpt", help=f"checkpoint file, hub-style folder or Hugging Face repo id (e.g. {DEFAULT_CKPT}); "
                        "without it a random-weight model is used")
         p.add_argument("--config", help="vggt-1b | tiny | a VGGTConfig JSON | an upstream tiny_config.json")
         p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
-        p.add_argument("--conf-threshold", type=float, default=50.0,
-                       help="drop this percentile of lowest-confidence depth pixels from the point cloud")
-        p.add_argument("--resolution", type=int, default=518, help="image width fed to the model (multiple of 14)")
-        p.add_argument("--overwrite", action="store_true")
+        p.add_argument("--conf-threshold", type=_percentile, default=50.0,
+                       help="drop this percentile (0 <= P < 100) of lowest-confidence depth pixels from the points")
+        p.add_argument("--resolution", type=_resolution, default=518, help="image width fed to the model (multiple of 14)")
+        p.add_argument("--cameras", default="original", choices=["original", "model"],
+                       help="write cameras for the original photos (default) or for the model's input images")
+        p.add_argument("--colmap-format", default="bin", choices=["bin", "txt"], help="COLMAP model format (default bin)")
+        p.add_argument("--sparse-points-per-frame", type=_int_at_least(1), default=2000,
+                       help="points per frame in the COLMAP model (after --conf-threshold; default 2000)")
+        p.add_argument("--overwrite", action="store_true",
+                       help="replace an earlier litevggt result in --out as a whole (other folders are never replaced)")
 
-    r = sub.add_parser("reconstruct", help="reconstruct a scene from images or a video")
+    r = sub.add_parser("reconstruct", help="reconstruct a scene from images or a video", parents=[glob])
     r.add_argument("input", help="folder of images, a glob, a text file listing images, or a video")
     common(r)
     r.add_argument("--merge", default="ga", choices=["ga", "naive", "none"])
     r.add_argument("--fp8", default="off", choices=["auto", "te", "torch", "emulate", "off"])
-    r.add_argument("--max-frames", type=int)
-    r.add_argument("--stride", type=int, default=1)
+    r.add_argument("--max-frames", type=_int_at_least(1))
+    r.add_argument("--stride", type=_int_at_least(1), default=1)
     r.add_argument("--no-points-head", action="store_true", help="skip the point head (points come from depth)")
     r.add_argument("--pad-mixed", action="store_true", help="pad images of different aspect ratios to one size")
-    d = sub.add_parser("demo", help="reconstruct the bundled default scene")
+    d = sub.add_parser("demo", help="reconstruct the bundled default scene", parents=[glob])
     common(d)
-    d.add_argument("--frames", type=int, default=8)
+    d.add_argument("--frames", type=_int_at_least(1), default=8)
     d.set_defaults(out="demo_out")
     for a in d._actions:
         if a.dest == "out":
             a.required = False
-    i = sub.add_parser("info", help="describe a checkpoint")
+    i = sub.add_parser("info", help="describe a checkpoint and say whether reconstruct accepts it", parents=[glob])
     i.add_argument("ckpt")
+    i.add_argument("--config", help="check against this architecture instead of the presets")
+    i.add_argument("--no-points-head", action="store_true", help="check as `reconstruct --no-points-head` would")
     sub.add_parser("bench", help="speed/memory benchmark (see litevggt bench --help)", add_help=False)
     sub.add_parser("eval", help="the paper's evaluations on a dataset folder (see litevggt eval --help)", add_help=False)
     return ap
+
+
+EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+def _raise_interrupted(signum: int, frame: Any) -> None:
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def _signal_handlers():
+    """SIGINT and SIGTERM raise `Interrupted` (so cleanup runs) while a command runs; restored afterwards."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, _raise_interrupted) for s in EXIT_SIGNAL}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -398,28 +755,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = ap.parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0) if e.code in (0, None) else 2
+    for flag in ("verbose", "quiet", "debug"):
+        setattr(args, flag, getattr(args, flag, False))
     logging.basicConfig(level=logging.DEBUG if args.verbose else (logging.WARNING if args.quiet else logging.INFO),
                         format="%(levelname)s: %(message)s" if args.verbose else "%(message)s")
+    ctx = RunContext()
     try:
-        if args.command == "reconstruct":
-            s = reconstruct(args)
-        elif args.command == "demo":
-            s = demo(args)
-        else:
-            info(args)
-            return 0
+        with _signal_handlers():
+            if args.command == "reconstruct":
+                s = reconstruct(args, ctx)
+            elif args.command == "demo":
+                s = demo(args, ctx)
+            else:
+                info(args)
+                return 0
         if not args.quiet:
             t = s["timing_s"]
             print(f"wrote {args.out}: {s['input']['frames']} frames, inference {t['inference_s']:.2f}s, "
-                  f"points.ply, sparse/0, cameras.json, depth/, summary.json")
+                  f"export {t['export_s']:.2f}s; points.ply ({s['points']['dense']} points), sparse/0 "
+                  f"({args.colmap_format}, {s['points']['sparse']} points), cameras.json, depth/, summary.json")
         return 0
-    except KeyboardInterrupt:
-        print("litevggt: interrupted; no partial result files were left behind", file=sys.stderr)
-        return 1
-    except (UserError, ValueError, TypeError, FileNotFoundError, ImportError) as e:
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", signal.SIGINT)
+        state = ctx.results.state() if ctx.results is not None else f"nothing was written to {args.out!r}" \
+            if hasattr(args, "out") else "nothing was written"
+        print(f"litevggt: interrupted by {signal.Signals(signum).name}; {state}", file=sys.stderr)
+        return EXIT_SIGNAL.get(signum, 130)
+    except (UserError, ValueError, TypeError, FileNotFoundError, ImportError, OSError) as e:
         if args.debug:
             raise
-        print(f"litevggt: error: {e}", file=sys.stderr)
+        msg = str(e)
+        if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
+            msg += f" ({e.filename})"
+        print(f"litevggt: error: {msg}", file=sys.stderr)
         return 2
     except Exception as e:  # noqa: BLE001
         if args.debug:
