@@ -34,7 +34,7 @@ def test_reconstruct_writes_all_outputs(scene_dir, tmp_path, capsys):
     code, _, err = run(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny",
                         "--resolution", str(RES), "--conf-threshold", "20"], capsys)
     assert code == 0, err
-    for rel in ("points.ply", "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt",
+    for rel in ("points.ply", "sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin",
                 "cameras.json", "summary.json"):
         assert (out / rel).is_file(), rel
     names = sorted(p.name for p in scene_dir.iterdir() if p.suffix in (".png", ".jpg"))
@@ -52,7 +52,10 @@ def test_reconstruct_writes_all_outputs(scene_dir, tmp_path, capsys):
     np.testing.assert_allclose(model.intrinsics, cams["intrinsics"], atol=1e-9)
     np.testing.assert_allclose(cams["world_from_camera"] @ cams["camera_from_world"], np.broadcast_to(np.eye(4), (4, 4, 4)), atol=1e-9)
     assert cams["names"] == model.names == names
-    assert len(model.points) == len(pts)
+    # the COLMAP model holds a per-frame budget of the dense cloud's points (2000 per frame by default)
+    assert 0 < len(model.points) <= 2000 * len(names) and len(model.points) < len(pts)
+    dense = {tuple(p) for p in pts.astype(np.float64)}
+    assert all(tuple(p) in dense for p in model.points)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["input"]["frames"] == len(names)
     assert summary["model"]["random_weights"] is True

@@ -31,6 +31,17 @@ def scene_dir(tmp_path_factory):
     return d
 
 
+@pytest.fixture(scope="module")
+def full_sd(tiny_state_dict):
+    """The tiny upstream checkpoint (every head, random weights) with a fixed positive field of view:
+    with its random camera head some frames get a field of view of exactly 0 (an infinite focal),
+    which the command line refuses (tested in test_cli_robust)."""
+    sd = {k: v.clone() for k, v in tiny_state_dict.items()}
+    sd["camera_head.pose_branch.fc2.weight"][7:9] = 0
+    sd["camera_head.pose_branch.fc2.bias"][7:9] = 0.25
+    return sd
+
+
 def run(args, capsys):
     code = main(args)
     cap = capsys.readouterr()
@@ -63,18 +74,18 @@ def _write(kind: str, sd: dict, tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("kind", ["safetensors", "pt", "wrapped", "ddp", "te", "hub_folder"])
-def test_full_checkpoint_loads_from_the_command_line(kind, scene_dir, tmp_path, tiny_state_dict, capsys, caplog):
+def test_full_checkpoint_loads_from_the_command_line(kind, scene_dir, tmp_path, full_sd, capsys, caplog):
     import logging
     caplog.set_level(logging.INFO, logger="litevggt")
-    assert sum(k.startswith("track_head.") for k in tiny_state_dict) > 0  # a complete checkpoint
-    ck = _write(kind, tiny_state_dict, tmp_path)
+    assert sum(k.startswith("track_head.") for k in full_sd) > 0  # a complete checkpoint
+    ck = _write(kind, full_sd, tmp_path)
     out = tmp_path / "rec"
     code, _, err = run(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--ckpt", str(ck),
                         "--config", "tiny", "--resolution", str(RES)], capsys)
     assert code == 0, err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model"]["random_weights"] is False
-    n_track = sum(k.startswith("track_head.") for k in tiny_state_dict)
+    n_track = sum(k.startswith("track_head.") for k in full_sd)
     assert any(f"dropped the {n_track} keys of the track_head" in n for n in summary["model"]["checkpoint_notes"])
     assert "track_head" in caplog.text and "dropped" in caplog.text
     # info agrees with what reconstruct accepted
@@ -85,16 +96,16 @@ def test_full_checkpoint_loads_from_the_command_line(kind, scene_dir, tmp_path, 
     assert res["reconstruct"]["dropped_heads"] == {"track_head": n_track}
 
 
-def test_cli_outputs_are_the_checkpoints_predictions(scene_dir, tmp_path, tiny_state_dict, capsys):
+def test_cli_outputs_are_the_checkpoints_predictions(scene_dir, tmp_path, full_sd, capsys):
     """The weights really are used: depth written by the CLI equals the Python API's on the same images."""
     from litevggt import LiteVGGT, VGGTConfig
     from litevggt.utils.images import list_images, load_and_preprocess_images
-    ck = _write("safetensors", tiny_state_dict, tmp_path)
+    ck = _write("safetensors", full_sd, tmp_path)
     out = tmp_path / "rec"
     code, _, err = run(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--ckpt", str(ck),
                         "--config", "tiny", "--resolution", str(RES), "--no-points-head"], capsys)
     assert code == 0, err
-    model = LiteVGGT.from_vggt(tiny_state_dict, config=VGGTConfig.tiny(enable_track=False, enable_point=False)).eval()
+    model = LiteVGGT.from_vggt(full_sd, config=VGGTConfig.tiny(enable_track=False, enable_point=False)).eval()
     paths = list_images(scene_dir)
     pred = model(load_and_preprocess_images(paths, target_size=RES))
     for i, p in enumerate(paths):
@@ -102,8 +113,8 @@ def test_cli_outputs_are_the_checkpoints_predictions(scene_dir, tmp_path, tiny_s
                                    rtol=1e-5, atol=1e-6)
 
 
-def test_disabled_heads_keys_are_still_checked(tmp_path, tiny_state_dict, scene_dir, capsys):
-    bad = dict(tiny_state_dict)
+def test_disabled_heads_keys_are_still_checked(tmp_path, full_sd, scene_dir, capsys):
+    bad = dict(full_sd)
     k = next(k for k in bad if k.startswith("track_head.") and bad[k].dim() >= 2)
     bad[k] = torch.zeros(*bad[k].shape[:-1], bad[k].shape[-1] + 1)
     ck = save_checkpoint(bad, tmp_path / "bad.safetensors")
@@ -114,8 +125,8 @@ def test_disabled_heads_keys_are_still_checked(tmp_path, tiny_state_dict, scene_
     assert not out.exists()
 
 
-def test_checkpoint_without_point_head_needs_the_flag(tmp_path, tiny_state_dict, scene_dir, capsys):
-    sd = {k: v for k, v in tiny_state_dict.items() if not k.startswith("point_head.")}
+def test_checkpoint_without_point_head_needs_the_flag(tmp_path, full_sd, scene_dir, capsys):
+    sd = {k: v for k, v in full_sd.items() if not k.startswith("point_head.")}
     ck = save_checkpoint(sd, tmp_path / "nopoint.safetensors")
     code, _, err = run(["reconstruct", str(scene_dir), "--out", str(tmp_path / "a"), "--ckpt", str(ck),
                         "--config", "tiny", "--resolution", str(RES)], capsys)
@@ -130,9 +141,9 @@ def test_checkpoint_without_point_head_needs_the_flag(tmp_path, tiny_state_dict,
     assert res["reconstruct"]["accepted"] is True
 
 
-def test_non_finite_weights_rejected_at_load_naming_the_key(tmp_path, tiny_state_dict, scene_dir, capsys, monkeypatch):
+def test_non_finite_weights_rejected_at_load_naming_the_key(tmp_path, full_sd, scene_dir, capsys, monkeypatch):
     import litevggt.utils.images as images_mod
-    sd = dict(tiny_state_dict)
+    sd = dict(full_sd)
     keys = [k for k in sd if k.startswith("aggregator.global_blocks.1.")]
     sd[keys[0]] = sd[keys[0]].clone()
     sd[keys[0]].view(-1)[0] = float("nan")
@@ -172,10 +183,11 @@ def test_malicious_pickle_names_the_global_and_never_suggests_unsafe_loading(tmp
         def __reduce__(self):
             return (print, ("pwned",))
     path = tmp_path / "evil.pt"
-    with open(path, "wb") as f:
+    torch.save({"w": torch.zeros(2), "hook": Evil()}, path)  # torch's zip format, a code reference inside
+    with open(tmp_path / "raw.pkl", "wb") as f:
         pickle.dump({"w": Evil()}, f)
     (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
-    for p in (path, tmp_path / "random.pt"):
+    for p in (path, tmp_path / "raw.pkl", tmp_path / "random.pt"):
         code, out, err = run(["info", str(p)], capsys)
         assert code == 2 and len(err.strip().splitlines()) == 1, err
         assert "weights_only=False" not in err and "pwned" not in out
@@ -202,12 +214,12 @@ def test_float64_and_requires_grad_images(tiny_model):
         tiny_model(g)
 
 
-def test_eval_loads_a_full_checkpoint(tmp_path, tiny_state_dict):
+def test_eval_loads_a_full_checkpoint(tmp_path, full_sd):
     from litevggt.data.layouts import write_scannet
     from litevggt.data.synthetic import render_scene
     from litevggt.eval.runner import main as eval_main
     write_scannet(render_scene(4, 56, 70, "orbit", 0, num_points=5000), tmp_path / "scannet", name="scene0000_00")
-    ck = _write("pt", tiny_state_dict, tmp_path)
+    ck = _write("pt", full_sd, tmp_path)
     out = tmp_path / "eval"
     assert eval_main(["--dataset", "scannet", "--root", str(tmp_path / "scannet"), "--out", str(out), "--resolution",
                       "70", "--no-progress", "--quiet", "--ckpt", str(ck), "--config", "tiny", "--method", "lite",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 from litevggt.io import (
     ColmapTracks,
     atomic_write,
+    colmap_image_names,
     points_from_depth,
     read_cameras_json,
     read_colmap_model,
@@ -69,6 +71,75 @@ def test_atomic_write_keeps_the_old_file_on_failure_and_replaces_on_success(tmp_
         f.write("new")
     assert target.read_text() == "new"
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+
+
+class _FullDisk:
+    """A file object whose writes fail like a full disk (the real temporary file stays open)."""
+
+    def __init__(self, f):
+        self._f = f
+
+    def write(self, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def _full_disk(monkeypatch):
+    import builtins
+
+    import litevggt.io.export as export_mod
+
+    monkeypatch.setattr(export_mod, "open", lambda *a, **k: _FullDisk(builtins.open(*a, **k)), raising=False)
+
+
+def test_atomic_write_full_disk_names_the_path_and_leaves_no_temp_file(tmp_path, monkeypatch):
+    _full_disk(monkeypatch)
+    target = tmp_path / "out.bin"
+    with pytest.raises(OSError) as info:
+        with atomic_write(target, "wb") as f:
+            f.write(b"data")
+    assert info.value.errno == errno.ENOSPC
+    assert str(target) in str(info.value) and "cannot write" in str(info.value)
+    assert isinstance(info.value.__cause__, OSError)
+    assert list(tmp_path.iterdir()) == []  # no *.tmp-* left, no final file
+
+
+def test_writers_on_a_full_disk_keep_the_old_file(tmp_path, monkeypatch):
+    old = tmp_path / "points.ply"
+    old.write_bytes(b"old cloud")
+    _full_disk(monkeypatch)
+    with pytest.raises(OSError, match="cannot write .*points.ply"):
+        write_ply(old, np.zeros((3, 3)))
+    E, K = _cameras(2)
+    with pytest.raises(OSError, match=r"cannot write .*cameras\.bin") as info:
+        write_colmap_model(tmp_path / "sparse", E, K, (350, 518), ["a.png", "b.png"], np.zeros((1, 3)),
+                           np.zeros((1, 3), np.uint8))
+    assert info.value.errno == errno.ENOSPC
+    with pytest.raises(OSError, match=r"cannot write .*cameras\.json"):
+        write_cameras_json(tmp_path / "cameras.json", E, K, ["a.png", "b.png"], (350, 518))
+    assert old.read_bytes() == b"old cloud"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["points.ply", "sparse"]
+
+
+def test_atomic_write_failed_rename_and_unwritable_folder(tmp_path, monkeypatch):
+    import litevggt.io.export as export_mod
+
+    def no_rename(src, dst):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+
+    monkeypatch.setattr(export_mod.os, "replace", no_rename)
+    target = tmp_path / "out.txt"
+    with pytest.raises(PermissionError, match="cannot write .*out.txt"):
+        with atomic_write(target, "w") as f:
+            f.write("text")
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    missing = tmp_path / "no" / "such" / "folder" / "x.txt"
+    with pytest.raises(FileNotFoundError, match=f"cannot write {missing}"):
+        with atomic_write(missing, "w"):
+            pass
 
 
 def test_unique_stems_sanitises_and_deduplicates():
@@ -175,7 +246,7 @@ def test_colmap_round_trip(tmp_path):
     pts = rng.normal(size=(M, 3)).astype(np.float32)
     rgb = rng.integers(0, 256, (M, 3), dtype=np.uint8)
     names = [f"frame_{i:03d}.png" for i in range(S)]
-    write_colmap_model(tmp_path, E, K, (350, 518), names, pts, rgb)
+    write_colmap_model(tmp_path, E, K, (350, 518), names, pts, rgb, binary=False)
     m = read_colmap_model(tmp_path)
     np.testing.assert_allclose(m.extrinsics, E, rtol=0, atol=1e-9)
     np.testing.assert_allclose(m.intrinsics, K, rtol=0, atol=1e-9)
@@ -197,7 +268,7 @@ def test_colmap_round_trip(tmp_path):
 def test_colmap_principal_point_gets_half_a_pixel(tmp_path):
     E, K = _cameras(2)
     write_colmap_model(tmp_path, E, K, [(350, 518), (360, 500)], ["a.png", "b.png"], np.zeros((0, 3)),
-                       np.zeros((0, 3), np.uint8))
+                       np.zeros((0, 3), np.uint8), binary=False)
     rows = [line.split() for line in _data_lines(tmp_path / "cameras.txt") if line]
     assert [r[:4] for r in rows] == [["1", "PINHOLE", "518", "350"], ["2", "PINHOLE", "500", "360"]]
     assert [float(r[6]) for r in rows] == [259.5, 259.5] and [float(r[7]) for r in rows] == [175.5, 175.5]
@@ -214,7 +285,8 @@ def test_colmap_files_structure_and_header_counts(tmp_path):
     rgb = rng.integers(0, 256, (M, 3), dtype=np.uint8)
     # observations: point 0 in frames 0 and 2, point 3 in frame 0, point 5 in frame 1; frame 2 sees one
     tracks = ColmapTracks(np.array([0, 3, 0, 5]), np.array([0, 0, 2, 1]), rng.uniform(0, 300, (4, 2)))
-    write_colmap_model(tmp_path, E, K, (350, 518), ["a.png", "b.png", "c.png"], pts, rgb, tracks=tracks)
+    write_colmap_model(tmp_path, E, K, (350, 518), ["a.png", "b.png", "c.png"], pts, rgb, tracks=tracks,
+                       binary=False)
 
     images_txt = (tmp_path / "images.txt").read_text()
     assert "# Number of images: 3, mean observations per image: 1.3333333333333333\n" in images_txt
@@ -427,7 +499,7 @@ def test_export_pipeline_into_ply_and_colmap(tmp_path):
     np.testing.assert_array_equal(p, pts)
     np.testing.assert_array_equal(m.points, pts)
     np.testing.assert_array_equal(m.colors, c)
-    assert sorted(os.listdir(tmp_path / "sparse")) == ["cameras.txt", "images.txt", "points3D.txt"]
+    assert sorted(os.listdir(tmp_path / "sparse")) == ["cameras.bin", "images.bin", "points3D.bin"]  # binary by default
 
 
 def test_colmap_tracks_round_trip_across_formatting_chunks(tmp_path, monkeypatch):
@@ -441,7 +513,8 @@ def test_colmap_tracks_round_trip_across_formatting_chunks(tmp_path, monkeypatch
     rgb = rng.integers(0, 256, (M, 3), dtype=np.uint8)
     tracks = ColmapTracks(rng.integers(0, M - 2, K_obs), rng.integers(0, S, K_obs), rng.uniform(0, 300, (K_obs, 2)))
     errors = rng.uniform(0, 2, M)
-    write_colmap_model(tmp_path, E, K, (350, 518), ["a.png", "b.png", "c.png"], pts, rgb, tracks=tracks, errors=errors)
+    write_colmap_model(tmp_path, E, K, (350, 518), ["a.png", "b.png", "c.png"], pts, rgb, tracks=tracks, errors=errors,
+                       binary=False)
     m = read_colmap_model(tmp_path)
     _, _, p3d = read_colmap_text(tmp_path)
     np.testing.assert_array_equal(m.points, pts)
@@ -451,3 +524,212 @@ def test_colmap_tracks_round_trip_across_formatting_chunks(tmp_path, monkeypatch
     np.testing.assert_array_equal(m.tracks.frame_index, tracks.frame_index[order])
     np.testing.assert_allclose(m.tracks.xy, tracks.xy[order], atol=1e-9)
     assert p3d.track_lengths[-2:].tolist() == [0, 0]
+
+
+# ------------------------------------------------------------------------------------------------
+# names COLMAP can store
+# ------------------------------------------------------------------------------------------------
+def test_colmap_image_names_replace_whitespace_and_control_characters():
+    names = ["my photo.jpg", "tab\there.png", "line\nbreak.png", "nul\x00.png", "del\x7f.png", "nbsp\u00a0.png",
+             "crlf\r\n.png", "plain/dir name/IMG 1.JPG", "ok.png"]
+    out = colmap_image_names(names)
+    assert out == ["my_photo.jpg", "tab_here.png", "line_break.png", "nul_.png", "del_.png", "nbsp_.png",
+                   "crlf__.png", "plain/dir_name/IMG_1.JPG", "ok.png"]
+    assert colmap_image_names(names) == out  # deterministic
+
+
+def test_colmap_image_names_are_unique_and_never_take_an_input_name():
+    names = ["a b.jpg", "a_b.jpg", "x.jpg", "x.jpg", "x_2.jpg", "IMG_0001.jpg", "IMG_0001.jpg", "IMG_0001.jpg",
+             "noext", "noext", "a\tb.jpg"]
+    out = colmap_image_names(names)
+    assert out == ["a_b_2.jpg", "a_b.jpg", "x.jpg", "x_3.jpg", "x_2.jpg", "IMG_0001.jpg", "IMG_0001_2.jpg",
+                   "IMG_0001_3.jpg", "noext", "noext_2", "a_b_3.jpg"]
+    assert len(set(out)) == len(out)
+    # a storable input name keeps its name even when a sanitised one comes first
+    assert out[names.index("a_b.jpg")] == "a_b.jpg" and out[names.index("x_2.jpg")] == "x_2.jpg"
+    assert colmap_image_names(["a.b/c d", "a.b/c_d"]) == ["a.b/c_d_2", "a.b/c_d"]  # extension of the last part only
+
+
+def test_colmap_image_names_reject_empty_and_non_strings():
+    with pytest.raises(ValueError, match=r"names\[1\] is empty"):
+        colmap_image_names(["a.png", ""])
+    with pytest.raises(TypeError, match="single string"):
+        colmap_image_names("a.png")
+    with pytest.raises(TypeError, match=r"names\[0\] must be a string"):
+        colmap_image_names([3])
+
+
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("bad", ["a b.png", "a\tb.png", "a\nb.png", "a\x00b.png", "a\x1bb.png"])
+def test_colmap_model_refuses_names_it_cannot_store(tmp_path, binary, bad):
+    E, K = _cameras(2)
+    pts, rgb = np.zeros((1, 3)), np.zeros((1, 3), np.uint8)
+    with pytest.raises(ValueError, match="colmap_image_names") as info:
+        write_colmap_model(tmp_path, E, K, (350, 518), [bad, "c.png"], pts, rgb, binary=binary)
+    assert repr(bad) in str(info.value)
+    with pytest.raises(ValueError, match=r"'c.png' appears more than once.*colmap_image_names"):
+        write_colmap_model(tmp_path, E, K, (350, 518), ["c.png", "c.png"], pts, rgb, binary=binary)
+    with pytest.raises(ValueError, match=r"names\[0\] is empty"):
+        write_colmap_model(tmp_path, E, K, (350, 518), ["", "c.png"], pts, rgb, binary=binary)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_colmap_model_with_sanitised_names_round_trips(tmp_path, binary):
+    S = 4
+    E, K = _cameras(S)
+    names = colmap_image_names(["IMG 0001.jpg", "IMG_0001.jpg", "IMG_0001.jpg", "x\ny.png"])
+    write_colmap_model(tmp_path, E, K, (350, 518), names, np.zeros((2, 3)), np.zeros((2, 3), np.uint8),
+                       binary=binary)
+    assert read_colmap_model(tmp_path).names == names == ["IMG_0001_2.jpg", "IMG_0001.jpg", "IMG_0001_3.jpg",
+                                                          "x_y.png"]
+
+
+# ------------------------------------------------------------------------------------------------
+# cameras.json extras
+# ------------------------------------------------------------------------------------------------
+def test_cameras_json_frame_extra_and_meta_round_trip(tmp_path):
+    E, K = _cameras(2)
+    names = ["my photo.jpg", "IMG_0001.jpg"]
+    extra = [{"original_name": "my photo.jpg", "colmap_name": "my_photo.jpg", "model_region": [0, 10, 518, 360],
+              "model_intrinsics": K[0]},  # numpy array: written as a list
+             {"original_name": "IMG_0001.jpg", "colmap_name": "IMG_0001.jpg", "model_region": (0, 0, 518, 392),
+              "model_intrinsics": K[1].tolist(), "scale": np.float32(0.5)}]
+    meta = {"cameras_for": "original", "nested": {"a": [1, 2]}}
+    write_cameras_json(tmp_path / "cameras.json", E, K, names, (350, 518), frame_extra=extra, meta=meta)
+    r = read_cameras_json(tmp_path / "cameras.json")
+    assert r["names"] == names
+    assert r["meta"] == meta
+    assert r["frames_extra"][0] == {"original_name": "my photo.jpg", "colmap_name": "my_photo.jpg",
+                                   "model_region": [0, 10, 518, 360], "model_intrinsics": K[0].tolist()}
+    assert r["frames_extra"][1]["model_region"] == [0, 0, 518, 392] and r["frames_extra"][1]["scale"] == 0.5
+    np.testing.assert_array_equal(r["intrinsics"], K)
+    doc = json.loads((tmp_path / "cameras.json").read_text())
+    assert list(doc) == ["convention", "cameras_for", "nested", "frames"]
+    # without extras: empty dicts, as before
+    write_cameras_json(tmp_path / "plain.json", E, K, names, (350, 518))
+    r = read_cameras_json(tmp_path / "plain.json")
+    assert r["frames_extra"] == [{}, {}] and r["meta"] == {}
+
+
+def test_cameras_json_extras_are_checked(tmp_path):
+    E, K = _cameras(2)
+    args = (tmp_path / "c.json", E, K, ["a.png", "b.png"], (350, 518))
+    with pytest.raises(ValueError, match=r"frame_extra must be 2 mappings"):
+        write_cameras_json(*args, frame_extra=[{}])
+    with pytest.raises(ValueError, match=r"frame_extra\[1\] keys .*'intrinsics'"):
+        write_cameras_json(*args, frame_extra=[{}, {"intrinsics": 1}])
+    with pytest.raises(TypeError, match="frame_extra must be a sequence"):
+        write_cameras_json(*args, frame_extra={"a": 1})
+    with pytest.raises(ValueError, match=r"meta keys .*'frames'"):
+        write_cameras_json(*args, meta={"frames": []})
+    with pytest.raises(ValueError, match="non-finite"):
+        write_cameras_json(*args, meta={"x": float("nan")})
+    with pytest.raises(TypeError, match="cannot be written as JSON"):
+        write_cameras_json(*args, frame_extra=[{"x": object()}, {}])
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------------------
+# bounded point clouds: per-frame budget and voxels
+# ------------------------------------------------------------------------------------------------
+def _random_depth_scene(S: int = 3, H: int = 20, W: int = 24, seed: int = 11):
+    rng = np.random.default_rng(seed)
+    E, K = _cameras(S, seed)
+    K[:, 0, 2], K[:, 1, 2] = W / 2, H / 2
+    depth = rng.uniform(1.0, 3.0, (S, H, W)).astype(np.float32)
+    depth[0, :5] = np.nan  # frame 0 loses 5 rows
+    depth[2, :, 3:] = 0.0  # frame 2 keeps only 3 columns: fewer valid pixels than the budget below
+    conf = rng.permutation(S * H * W).reshape(S, H, W).astype(np.float32) + 1.0
+    return depth, E, K, conf
+
+
+def _rows_in(pts_full, pts):
+    """Row index in ``pts_full`` of every row of ``pts`` (KeyError if one is missing)."""
+    lookup = {tuple(r): i for i, r in enumerate(pts_full.tolist())}
+    return np.array([lookup[tuple(r)] for r in pts.tolist()], dtype=np.int64)
+
+
+def test_points_from_depth_per_frame_budget():
+    depth, E, K, conf = _random_depth_scene()
+    S, H, W = depth.shape
+    full, full_rgb = points_from_depth(depth, E, K, conf=conf, images=np.zeros((S, H, W, 3), np.uint8))
+    valid = np.isfinite(depth) & (depth > 0)
+    per_frame_full = valid.reshape(S, -1).sum(1)  # [S] = 380, 480, 60
+    budget = 100
+    a, rgb = points_from_depth(depth, E, K, conf=conf, images=np.zeros((S, H, W, 3), np.uint8),
+                               max_points_per_frame=budget)
+    b, _ = points_from_depth(depth, E, K, conf=conf, max_points_per_frame=budget)
+    np.testing.assert_array_equal(a, b)  # deterministic by default
+    assert rgb.shape == (a.shape[0], 3)
+    pos = _rows_in(full, a)  # kept points are points of the unbounded cloud
+    assert (np.diff(pos) > 0).all()  # in pixel order, no repeats
+    frame_of_full = np.repeat(np.arange(S), per_frame_full)
+    counts = np.bincount(frame_of_full[pos], minlength=S)
+    np.testing.assert_array_equal(counts, np.minimum(per_frame_full, budget))
+    c, _ = points_from_depth(depth, E, K, conf=conf, max_points_per_frame=budget, generator=np.random.default_rng(5))
+    d, _ = points_from_depth(depth, E, K, conf=conf, max_points_per_frame=budget, generator=np.random.default_rng(5))
+    np.testing.assert_array_equal(c, d)
+    assert not np.array_equal(a, c)
+    big, _ = points_from_depth(depth, E, K, max_points_per_frame=10 ** 6)
+    np.testing.assert_array_equal(big, full)
+    # after the confidence selection: each frame keeps at most `budget` of its above-threshold pixels
+    thr, _ = points_from_depth(depth, E, K, conf=conf, conf_threshold=50.0)
+    kept, _ = points_from_depth(depth, E, K, conf=conf, conf_threshold=50.0, max_points_per_frame=budget)
+    rows = {tuple(r) for r in thr.tolist()}
+    assert all(tuple(r) in rows for r in kept.tolist())
+
+
+def test_points_from_depth_voxel_keeps_the_most_confident_point_per_voxel():
+    depth, E, K, conf = _random_depth_scene()
+    full, _ = points_from_depth(depth, E, K, conf=conf)
+    voxel = 0.4
+    kept, _ = points_from_depth(depth, E, K, conf=conf, voxel_size=voxel)
+    # reference, one voxel at a time (from the float64 world points, recomputed here)
+    from litevggt.utils.geometry import unproject_depth_map_to_point_map
+    w64 = unproject_depth_map_to_point_map(depth, E, K).reshape(-1, 3)
+    valid = (np.isfinite(depth) & (depth > 0)).reshape(-1)
+    w64, c = w64[valid], conf.reshape(-1)[valid]
+    best = {}
+    for i, key in enumerate(map(tuple, np.floor(w64 / voxel).astype(np.int64).tolist())):
+        if key not in best or c[i] > c[best[key]]:
+            best[key] = i
+    expected = np.sort(np.array(list(best.values())))
+    np.testing.assert_array_equal(kept, full[expected])
+    assert kept.shape[0] == len(best) < full.shape[0]
+    # without conf: the first point (pixel order) of each voxel
+    first = {}
+    for i, key in enumerate(map(tuple, np.floor(w64 / voxel).astype(np.int64).tolist())):
+        first.setdefault(key, i)
+    nc, _ = points_from_depth(depth, E, K, voxel_size=voxel)
+    np.testing.assert_array_equal(nc, full[np.sort(np.array(list(first.values())))])
+    assert not np.array_equal(nc, kept)  # the confidence decides
+
+
+def test_points_from_depth_budget_then_voxel_then_cap():
+    depth, E, K, conf = _random_depth_scene()
+    full, _ = points_from_depth(depth, E, K, conf=conf)
+    budget_only, _ = points_from_depth(depth, E, K, conf=conf, max_points_per_frame=150)
+    both, _ = points_from_depth(depth, E, K, conf=conf, max_points_per_frame=150, voxel_size=0.3)
+    rows = {tuple(r) for r in budget_only.tolist()}
+    assert both.shape[0] < budget_only.shape[0] and all(tuple(r) in rows for r in both.tolist())
+    capped, _ = points_from_depth(depth, E, K, conf=conf, max_points_per_frame=150, voxel_size=0.3, max_points=20)
+    rows = {tuple(r) for r in both.tolist()}
+    assert capped.shape[0] == 20 and all(tuple(r) in rows for r in capped.tolist())
+    assert full.shape[0] > budget_only.shape[0]
+
+
+@pytest.mark.parametrize("kw", [{"max_points_per_frame": 0}, {"max_points_per_frame": -3},
+                                {"max_points_per_frame": 2.5}, {"max_points_per_frame": True},
+                                {"voxel_size": 0.0}, {"voxel_size": -1.0}, {"voxel_size": float("nan")},
+                                {"voxel_size": float("inf")}, {"voxel_size": True}, {"voxel_size": "1"}])
+def test_points_from_depth_checks_budget_and_voxel(kw):
+    depth, E, K, conf = _random_depth_scene()
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        points_from_depth(depth, E, K, conf=conf, **kw)
+
+
+def test_points_from_depth_tiny_voxel_is_refused():
+    depth, E, K, conf = _random_depth_scene()
+    with pytest.raises(ValueError, match="too small"):
+        points_from_depth(depth, E, K, voxel_size=1e-300)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -138,7 +139,9 @@ def read_checkpoint(source: str | os.PathLike | Mapping[str, Any], map_location:
             raise CheckpointError(f"cannot read safetensors checkpoint {str(path)!r} (truncated or corrupt?): "
                                   f"{type(e).__name__}: {e}") from e
     try:
-        obj = torch.load(str(path), map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch's note on unusual pickle protocols: the error below says more
+            warnings.simplefilter("ignore", UserWarning)
+            obj = torch.load(str(path), map_location=map_location, weights_only=True)
     except Exception as e:
         raise CheckpointError(f"cannot read checkpoint {str(path)!r} with torch.load(weights_only=True): "
                               f"{_torch_load_reason(e)}") from e
@@ -155,12 +158,12 @@ def _torch_load_reason(e: BaseException) -> str:
     the pickle's code) are dropped.
     """
     lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    keep = [ln for ln in lines if "GLOBAL" in ln or "Unsupported" in ln]
+    keep = [ln for ln in lines if "GLOBAL" in ln or "Unsupported" in ln][:1]
     if not keep:
         keep = [ln for ln in lines if "weights_only" not in ln and "WeightsUnpickler" not in ln][:1]
-    text = " ".join(keep)[:300] if keep else ""
+    text = " ".join(keep).split(" Please use")[0][:300] if keep else ""
     hint = ("the file references Python code, which litevggt never runs; re-save the weights as a plain "
-            "state dict or .safetensors" if "GLOBAL" in text or "Unsupported" in text else
+            "state dict or .safetensors" if "GLOBAL" in text else
             "truncated, corrupt, or not a PyTorch file?")
     return f"{type(e).__name__}: {text} ({hint})" if text else f"{type(e).__name__} ({hint})"
 

@@ -1,4 +1,4 @@
-"""File exports of VGGT predictions: PLY point clouds, COLMAP text models, cameras JSON, depth maps.
+"""File exports of VGGT predictions: PLY point clouds, COLMAP models (binary and text), cameras JSON, depth maps.
 
 numpy arrays in, files out; every writer is atomic (see :func:`atomic_write`). Conventions are in
 :mod:`litevggt.io.export` (cameras, pixels) and :mod:`litevggt.io.colmap` (COLMAP's half-pixel shift).
@@ -11,8 +11,12 @@ from .colmap import (
     ColmapModel,
     ColmapPoints3D,
     ColmapTracks,
+    colmap_image_names,
+    read_colmap_binary,
     read_colmap_model,
+    read_colmap_records,
     read_colmap_text,
+    write_colmap_binary,
     write_colmap_model,
     write_colmap_text,
 )
@@ -30,7 +34,8 @@ from .ply import read_ply, read_ply_vertices, write_ply
 __all__ = [
     "atomic_write", "unique_stems",
     "write_ply", "read_ply", "read_ply_vertices",
-    "write_colmap_text", "read_colmap_text", "write_colmap_model", "read_colmap_model",
+    "write_colmap_text", "read_colmap_text", "write_colmap_binary", "read_colmap_binary", "read_colmap_records",
+    "write_colmap_model", "read_colmap_model", "colmap_image_names",
     "ColmapCamera", "ColmapImage", "ColmapPoints3D", "ColmapTracks", "ColmapModel", "PIXEL_CENTER_OFFSET",
     "write_cameras_json", "read_cameras_json", "write_depth", "read_depth_preview", "points_from_depth",
 ]

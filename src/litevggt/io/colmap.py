@@ -1,18 +1,20 @@
-"""COLMAP sparse models in the text format (``cameras.txt``, ``images.txt``, ``points3D.txt``).
+"""COLMAP sparse models, binary (``cameras.bin``, ``images.bin``, ``points3D.bin``) and text (``*.txt``).
 
 Two layers:
 
-- :func:`write_colmap_text` / :func:`read_colmap_text` work on COLMAP's own records
-  (:class:`ColmapCamera`, :class:`ColmapImage`, :class:`ColmapPoints3D`) with COLMAP's numbers as they
-  stand in the files.
+- :func:`write_colmap_binary` / :func:`read_colmap_binary` and :func:`write_colmap_text` /
+  :func:`read_colmap_text` work on COLMAP's own records (:class:`ColmapCamera`, :class:`ColmapImage`,
+  :class:`ColmapPoints3D`) with COLMAP's numbers as they stand in the files;
+  :func:`read_colmap_records` reads either format (``.bin`` first, as COLMAP does).
 - :func:`write_colmap_model` / :func:`read_colmap_model` work on litevggt's arrays (extrinsics,
-  intrinsics, point cloud) and do the conversions below.
+  intrinsics, point cloud) and do the conversions below. The writer writes the binary model by
+  default (``binary=False``: text); the reader reads either.
 
 Conventions of the array layer:
 
 - One ``PINHOLE`` camera per image (``fx fy cx cy``), since VGGT predicts per-frame intrinsics.
   Camera ``i + 1`` belongs to image ``i + 1``; 3D point ``j + 1`` is ``points[j]``.
-- Rotations: ``images.txt`` holds the **world-to-camera** rotation as a unit quaternion
+- Rotations: the image records hold the **world-to-camera** rotation as a unit quaternion
   ``QW QX QY QZ`` (scalar first, COLMAP's order; standardised to ``QW >= 0``) and the translation ``t``
   of ``X_cam = R X_world + t`` -- exactly litevggt's camera-from-world ``[R | t]``.
 - **Principal point / pixel centres.** litevggt (and VGGT, whose principal point is ``(W/2, H/2)``)
@@ -20,19 +22,27 @@ Conventions of the array layer:
   top-left pixel at ``(0.5, 0.5)``. The writer therefore adds ``0.5`` to ``cx``, ``cy`` and to every 2D
   observation, and the reader subtracts it. The round trip is exact for VGGT's ``(W/2, H/2)`` and for
   any coordinate with a short binary fraction, and within one ulp otherwise.
-- Numbers are written with Python's shortest round-trip ``repr``, so reading gives the written
-  float64 values back exactly.
-- Each file is written atomically; the three files of a model are not one transaction.
+- **Names.** COLMAP needs unique, non-empty image names; ``images.txt`` cannot hold whitespace and
+  ``images.bin`` cannot hold NUL. :func:`write_colmap_model` refuses names with whitespace or control
+  characters and duplicates (in both formats, so the two are interchangeable);
+  :func:`colmap_image_names` turns any names into storable, unique ones.
+- Binary files hold float64 as is; text numbers are written with Python's shortest round-trip
+  ``repr``. Either way reading gives the written float64 values back exactly.
+- Each file is written atomically; the three files of a model are not one transaction. A writer
+  touches only its own format's three files.
 
-All per-point work (formatting and parsing of 2D observations, 3D points and tracks) is vectorised;
-only per-camera and per-image records are handled one by one.
+All per-point work (2D observations, 3D points and tracks: formatting, packing, parsing) is
+vectorised; only per-camera and per-image records are handled one by one (and, in ``points3D.bin``,
+the walk from one variable-length record to the next; see :func:`_track_lengths`).
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import posixpath
 import re
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, Iterator, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
@@ -54,21 +64,48 @@ __all__ = [
     "ColmapModel",
     "write_colmap_text",
     "read_colmap_text",
+    "write_colmap_binary",
+    "read_colmap_binary",
+    "read_colmap_records",
     "write_colmap_model",
     "read_colmap_model",
+    "colmap_image_names",
     "PIXEL_CENTER_OFFSET",
 ]
 
 PIXEL_CENTER_OFFSET = 0.5
 """Added to litevggt pixel coordinates (``cx``, ``cy``, 2D points) to get COLMAP's."""
 
-# Number of parameters of COLMAP's camera models; the first ones are the pinhole part:
-# (f, cx, cy, ...) for the SIMPLE_* / RADIAL models, (fx, fy, cx, cy, ...) for the others.
-_MODEL_PARAMS = {
-    "SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "OPENCV_FISHEYE": 8,
-    "FULL_OPENCV": 12, "FOV": 5, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5, "THIN_PRISM_FISHEYE": 12,
+# COLMAP's camera models: name -> (model id in cameras.bin, number of parameters). The first
+# parameters are the pinhole part: (f, cx, cy, ...) for the single-focal models, (fx, fy, cx, cy, ...)
+# for the others; EQUIRECTANGULAR has none.
+_MODELS: Dict[str, Tuple[int, int]] = {
+    "SIMPLE_PINHOLE": (0, 3), "PINHOLE": (1, 4), "SIMPLE_RADIAL": (2, 4), "RADIAL": (3, 5), "OPENCV": (4, 8),
+    "OPENCV_FISHEYE": (5, 8), "FULL_OPENCV": (6, 12), "FOV": (7, 5), "SIMPLE_RADIAL_FISHEYE": (8, 4),
+    "RADIAL_FISHEYE": (9, 5), "THIN_PRISM_FISHEYE": (10, 12), "RAD_TAN_THIN_PRISM_FISHEYE": (11, 16),
+    "SIMPLE_DIVISION": (12, 4), "DIVISION": (13, 5), "SIMPLE_FISHEYE": (14, 3), "FISHEYE": (15, 4),
+    "EUCM": (16, 6), "EQUIRECTANGULAR": (17, 2),
 }
-_SINGLE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE")
+_MODEL_PARAMS = {name: n for name, (_, n) in _MODELS.items()}
+_MODEL_NAMES = {model_id: name for name, (model_id, _) in _MODELS.items()}
+_SINGLE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE",
+                 "SIMPLE_DIVISION", "SIMPLE_FISHEYE")
+_NO_PINHOLE = ("EQUIRECTANGULAR",)
+_UINT32_MAX = 2 ** 32 - 1  # COLMAP's invalid camera / image id
+_FILES = ("cameras", "images", "points3D")
+
+# Binary records (little-endian, packed), as COLMAP's reconstruction_io_binary.cc reads them.
+_CAMERA_HEAD = struct.Struct("<IiQQ")  # camera_id, model_id, width, height; then params as <f8
+_IMAGE_HEAD = struct.Struct("<I7dI")  # image_id, qw qx qy qz, tx ty tz, camera_id; then name NUL
+_U64 = struct.Struct("<Q")
+_POINT2D = np.dtype([("xy", "<f8", (2,)), ("point3d_id", "<i8")])  # uint64 on disk: -1 <-> 2^64 - 1
+_POINT3D_HEAD = np.dtype([("id", "<u8"), ("xyz", "<f8", (3,)), ("rgb", "u1", (3,)), ("error", "<f8"),
+                          ("track_length", "<u8")])  # 51 bytes, then track_length _TRACK_ELEM
+_TRACK_ELEM = np.dtype([("image_id", "<u4"), ("point2d_idx", "<u4")])
+
+# Characters COLMAP cannot keep in an image name: whitespace (images.txt splits on it) and control
+# characters (NUL ends a name in images.bin; the others break lines or terminals).
+_BAD_NAME_CHARS = re.compile(r"[\s\x00-\x1f\x7f-\x9f]")
 _LINES_PER_CHUNK = 1 << 16
 _COMMENT_LINES = re.compile(r"^[ \t]*#[^\n]*$", re.MULTILINE)
 
@@ -106,8 +143,8 @@ class ColmapCamera:
     @property
     def colmap_K(self) -> np.ndarray:
         """``[3, 3]`` pinhole part in COLMAP's pixel convention (distortion ignored)."""
-        if self.model not in _MODEL_PARAMS:
-            raise ValueError(f"camera {self.camera_id}: unknown model {self.model!r}; no pinhole matrix")
+        if self.model not in _MODEL_PARAMS or self.model in _NO_PINHOLE:
+            raise ValueError(f"camera {self.camera_id}: model {self.model!r} has no pinhole matrix")
         p = self.params
         fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if self.model in _SINGLE_FOCAL else (p[0], p[1], p[2], p[3])
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -129,7 +166,8 @@ class ColmapImage:
         qvec: ``[4]`` world-to-camera rotation ``(qw, qx, qy, qz)``.
         tvec: ``[3]`` translation of ``X_cam = R X_world + t``.
         camera_id: id of its camera.
-        name: image file name (no whitespace).
+        name: image file name, non-empty, no NUL (the text format also refuses whitespace and
+            control characters: see :func:`colmap_image_names`).
         xys: ``[N, 2]`` 2D observations in COLMAP's pixel convention.
         point3d_ids: ``[N]`` ids of the observed 3D points, ``-1`` for none.
     """
@@ -155,8 +193,8 @@ class ColmapImage:
             raise ValueError(
                 f"image {self.image_id}: point3d_ids must be [N] integers with N = {xys.shape[0]}; got {ids.shape}"
             )
-        if not isinstance(self.name, str) or not self.name or re.search(r"\s", self.name):
-            raise ValueError(f"image {self.image_id}: name must be a non-empty string without whitespace; got {self.name!r}")
+        if not isinstance(self.name, str) or not self.name or "\0" in self.name:
+            raise ValueError(f"image {self.image_id}: name must be a non-empty string without NUL; got {self.name!r}")
         object.__setattr__(self, "qvec", qvec)
         object.__setattr__(self, "tvec", tvec)
         object.__setattr__(self, "xys", xys)
@@ -213,7 +251,8 @@ class ColmapPoints3D:
                              f"{xyz.shape}, {rgb.shape}, {error.shape}")
         if not np.isfinite(xyz).all():
             raise ValueError(f"points3D: {int((~np.isfinite(xyz).all(1)).sum())} points are not finite")
-        if np.unique(ids).size != M or (M and ids.min() < 1):
+        increasing = bool((np.diff(ids) > 0).all())  # the usual case; unique without sorting
+        if (not increasing and np.unique(ids).size != M) or (M and ids.min() < 1):
             raise ValueError("points3D: ids must be unique positive integers")
         K = img.shape[0]
         if (offsets.shape != (M + 1,) or offsets[0] != 0 or offsets[-1] != K or (np.diff(offsets) < 0).any()
@@ -342,27 +381,12 @@ def _records(x: Union[Mapping[int, Any], Iterable[Any], None]) -> List[Any]:
     return list(x.values()) if isinstance(x, Mapping) else list(x)
 
 
-def write_colmap_text(
-    folder: PathLike,
+def _check_records(
     cameras: Union[Mapping[int, ColmapCamera], Iterable[ColmapCamera]],
     images: Union[Mapping[int, ColmapImage], Iterable[ColmapImage]],
-    points3d: Optional[ColmapPoints3D] = None,
-) -> None:
-    """Write ``cameras.txt``, ``images.txt`` and ``points3D.txt`` with COLMAP's header comments.
-
-    Numbers are written as given (COLMAP conventions). Records are written sorted by id. Every image
-    gets its two lines; the second (2D points ``X Y POINT3D_ID ...``) is empty when it has none.
-
-    Args:
-        folder: output folder (created).
-        cameras: :class:`ColmapCamera` records (a dict keyed by id or any iterable).
-        images: :class:`ColmapImage` records; each ``camera_id`` must be among the cameras.
-        points3d: :class:`ColmapPoints3D` or None for no points. Track image ids must be among the
-            images and each ``POINT2D_IDX`` within that image's 2D points.
-
-    Raises:
-        ValueError: duplicate ids or dangling references.
-    """
+    points3d: Optional[ColmapPoints3D],
+) -> Tuple[List[ColmapCamera], List[ColmapImage], ColmapPoints3D]:
+    """Sort the records by id and check ids, names and references (shared by both writers)."""
     cams = sorted(_records(cameras), key=lambda c: c.camera_id)
     imgs = sorted(_records(images), key=lambda i: i.image_id)
     pts = ColmapPoints3D.empty() if points3d is None else points3d
@@ -373,6 +397,7 @@ def write_colmap_text(
     dangling = sorted({i.camera_id for i in imgs} - set(cam_ids))
     if dangling:
         raise ValueError(f"images refer to cameras {dangling[:5]} that are not in cameras")
+    _check_unique_names([im.name for im in imgs], "images")
     if len(pts.track_image_ids):
         pos = np.searchsorted(img_ids, pts.track_image_ids).clip(0, max(len(img_ids) - 1, 0))
         if not len(img_ids) or (img_ids[pos] != pts.track_image_ids).any():
@@ -380,6 +405,35 @@ def write_colmap_text(
         n2d = np.array([i.xys.shape[0] for i in imgs], dtype=np.int64)
         if ((pts.track_point2d_idx < 0) | (pts.track_point2d_idx >= n2d[pos])).any():
             raise ValueError("points3d tracks have POINT2D_IDX outside their image's 2D points")
+    return cams, imgs, pts
+
+
+def write_colmap_text(
+    folder: PathLike,
+    cameras: Union[Mapping[int, ColmapCamera], Iterable[ColmapCamera]],
+    images: Union[Mapping[int, ColmapImage], Iterable[ColmapImage]],
+    points3d: Optional[ColmapPoints3D] = None,
+) -> None:
+    """Write ``cameras.txt``, ``images.txt`` and ``points3D.txt`` with COLMAP's header comments.
+
+    Numbers are written as given (COLMAP conventions). Records are written sorted by id. Every image
+    gets its two lines; the second (2D points ``X Y POINT3D_ID ...``) is empty when it has none.
+    Only these three files are written; other files in ``folder`` (a binary model too) are left alone.
+
+    Args:
+        folder: output folder (created).
+        cameras: :class:`ColmapCamera` records (a dict keyed by id or any iterable).
+        images: :class:`ColmapImage` records; each ``camera_id`` must be among the cameras; names unique
+            and free of whitespace and control characters (``images.txt`` splits on whitespace).
+        points3d: :class:`ColmapPoints3D` or None for no points. Track image ids must be among the
+            images and each ``POINT2D_IDX`` within that image's 2D points.
+
+    Raises:
+        ValueError: duplicate ids or names, dangling references, a name the text format cannot hold.
+    """
+    cams, imgs, pts = _check_records(cameras, images, points3d)
+    for im in imgs:  # per image
+        _check_name_chars(im.name, f"image {im.image_id} name")
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -461,8 +515,9 @@ def _read_images(path: Path) -> Dict[int, ColmapImage]:
         i += 1
         if not w:
             continue
-        if len(w) < 10:
-            raise ValueError(f"{path}: bad image line {lines[i - 1]!r}")
+        if len(w) != 10:
+            raise ValueError(f"{path}: image line needs 10 fields (IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, "
+                             f"the name without whitespace); got {len(w)}: {lines[i - 1]!r}")
         pts = np.array(lines[i].split() if i < len(lines) else [], dtype=np.float64)
         i += 1
         if pts.size % 3:
@@ -524,6 +579,389 @@ def read_colmap_text(folder: PathLike) -> Tuple[Dict[int, ColmapCamera], Dict[in
 
 
 # ------------------------------------------------------------------------------------------------
+# binary model
+# ------------------------------------------------------------------------------------------------
+def _check_id_range(ids: Sequence[int], what: str) -> None:
+    bad = [int(i) for i in ids if not (0 <= int(i) < _UINT32_MAX)]
+    if bad:
+        raise ValueError(f"{what} must lie in [0, 2^32 - 1) for the binary format; got {bad[:5]}")
+
+
+def write_colmap_binary(
+    folder: PathLike,
+    cameras: Union[Mapping[int, ColmapCamera], Iterable[ColmapCamera]],
+    images: Union[Mapping[int, ColmapImage], Iterable[ColmapImage]],
+    points3d: Optional[ColmapPoints3D] = None,
+) -> None:
+    """Write ``cameras.bin``, ``images.bin`` and ``points3D.bin`` (COLMAP's binary model).
+
+    The layout is COLMAP's (``reconstruction_io_binary.cc``, ``read_write_model.py``), little-endian
+    and packed:
+
+    - ``cameras.bin``: ``uint64 n``; per camera ``uint32 camera_id, int32 model_id, uint64 width,
+      uint64 height, float64 params[num_params(model)]``.
+    - ``images.bin``: ``uint64 n``; per image ``uint32 image_id, float64 qw qx qy qz tx ty tz,
+      uint32 camera_id``, the UTF-8 name ending in NUL, ``uint64 num_points2D``, then per 2D point
+      ``float64 x, y, uint64 point3D_id`` (``2^64 - 1`` for none; ``-1`` in :class:`ColmapImage`).
+    - ``points3D.bin``: ``uint64 n``; per point ``uint64 point3D_id, float64 x y z, uint8 r g b,
+      float64 error, uint64 track_length``, then per track element ``uint32 image_id,
+      uint32 point2D_idx``.
+
+    Numbers are written as given (COLMAP conventions), records sorted by id (points in the given
+    order). The 2D points of an image and all points and tracks are packed with numpy structured
+    arrays (no Python code per point). Each file is written atomically; only these three files are
+    written (other files in ``folder``, a text model too, are left alone).
+
+    Args:
+        folder: output folder (created).
+        cameras: :class:`ColmapCamera` records (a dict keyed by id or any iterable); models COLMAP knows.
+        images: :class:`ColmapImage` records; each ``camera_id`` must be among the cameras; names unique.
+        points3d: :class:`ColmapPoints3D` or None for no points (references as in :func:`write_colmap_text`).
+
+    Raises:
+        ValueError: duplicate ids or names, dangling references, an unknown camera model, ids outside
+            the ranges of the binary fields.
+    """
+    cams, imgs, pts = _check_records(cameras, images, points3d)
+    unknown = sorted({c.model for c in cams} - set(_MODELS))
+    if unknown:
+        raise ValueError(f"cameras use models {unknown} that have no COLMAP model id; known: {sorted(_MODELS)}")
+    _check_id_range([c.camera_id for c in cams], "camera ids")
+    _check_id_range([im.image_id for im in imgs], "image ids")
+    if any(c.width < 0 or c.height < 0 for c in cams):
+        raise ValueError("camera width and height must be >= 0")
+    bad_2d = [im.image_id for im in imgs if im.point3d_ids.size and im.point3d_ids.min() < -1]
+    if bad_2d:
+        raise ValueError(f"images {bad_2d[:5]} have POINT3D_IDs < -1 (-1 marks none)")
+    if len(pts) and pts.track_point2d_idx.size and pts.track_point2d_idx.max() >= _UINT32_MAX:
+        raise ValueError("points3d track POINT2D_IDX must be < 2^32 - 1 for the binary format")
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+
+    with atomic_write(folder / "cameras.bin", "wb") as f:
+        f.write(_U64.pack(len(cams)))
+        for c in cams:  # per camera
+            f.write(_CAMERA_HEAD.pack(int(c.camera_id), _MODELS[c.model][0], int(c.width), int(c.height)))
+            f.write(c.params.astype("<f8").tobytes())
+
+    with atomic_write(folder / "images.bin", "wb") as f:
+        f.write(_U64.pack(len(imgs)))
+        for im in imgs:  # per image; its 2D points in one structured array
+            f.write(_IMAGE_HEAD.pack(int(im.image_id), *im.qvec.tolist(), *im.tvec.tolist(), int(im.camera_id)))
+            f.write(im.name.encode("utf-8") + b"\0")
+            p2d = np.empty(im.xys.shape[0], dtype=_POINT2D)  # [N]
+            p2d["xy"] = im.xys
+            p2d["point3d_id"] = im.point3d_ids
+            f.write(_U64.pack(p2d.shape[0]))
+            f.write(p2d.tobytes())
+
+    M = len(pts)
+    head = np.empty(M, dtype=_POINT3D_HEAD)  # [M] 51-byte records
+    head["id"] = pts.ids
+    head["xyz"] = pts.xyz
+    head["rgb"] = pts.rgb
+    head["error"] = pts.error
+    head["track_length"] = pts.track_lengths
+    track = np.empty(pts.track_image_ids.shape[0], dtype=_TRACK_ELEM)  # [K] 8-byte records
+    track["image_id"] = pts.track_image_ids
+    track["point2d_idx"] = pts.track_point2d_idx
+    with atomic_write(folder / "points3D.bin", "wb") as f:
+        f.write(_U64.pack(M))
+        f.write(_interleave(head, track, pts.track_lengths))
+    logger.debug("wrote COLMAP binary model (%d cameras, %d images, %d points) to %s", len(cams), len(imgs), M, folder)
+
+
+def _head_mask(M: int, lengths: np.ndarray) -> np.ndarray:
+    """``[M * 51 + 8 K]`` bool: True on the bytes of the point heads, False on their tracks."""
+    runs = np.empty(2 * M, dtype=np.int64)  # head of point j, then its track
+    runs[0::2] = _POINT3D_HEAD.itemsize
+    runs[1::2] = lengths * _TRACK_ELEM.itemsize
+    return np.repeat(np.tile(np.array([True, False]), M), runs)
+
+
+def _interleave(head: np.ndarray, track: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """uint8 bytes of ``head[0], track[t_0], head[1], track[t_1], ...`` (point j owns ``lengths[j]`` elements)."""
+    if track.shape[0] == 0:
+        return head.view(np.uint8)
+    body = np.empty(head.nbytes + track.nbytes, dtype=np.uint8)
+    mask = _head_mask(head.shape[0], lengths)
+    body[mask] = head.view(np.uint8)
+    body[~mask] = track.view(np.uint8)
+    return body
+
+
+class _Bytes:
+    """Bounds-checked little-endian reads from one file's bytes; errors name the file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.data = path.read_bytes()
+        self.pos = 0
+
+    def need(self, n: int, what: str) -> None:
+        if n < 0 or self.pos + n > len(self.data):
+            raise ValueError(f"{self.path}: truncated at byte {self.pos}: {what} needs {n} more bytes, "
+                             f"{len(self.data) - self.pos} left")
+
+    def unpack(self, st: struct.Struct, what: str) -> Tuple[Any, ...]:
+        self.need(st.size, what)
+        out = st.unpack_from(self.data, self.pos)
+        self.pos += st.size
+        return out
+
+    def array(self, dtype: Any, count: int, what: str) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        self.need(count * dtype.itemsize, what)
+        out = np.frombuffer(self.data, dtype=dtype, count=count, offset=self.pos)
+        self.pos += count * dtype.itemsize
+        return out
+
+    def cstring(self, what: str) -> bytes:
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise ValueError(f"{self.path}: truncated at byte {self.pos}: {what} has no terminating NUL")
+        out = self.data[self.pos:end]
+        self.pos = end + 1
+        return out
+
+    def done(self) -> None:
+        if self.pos != len(self.data):
+            raise ValueError(f"{self.path}: {len(self.data) - self.pos} bytes left after the last record")
+
+
+def _read_cameras_bin(path: Path) -> Dict[int, ColmapCamera]:
+    r = _Bytes(path)
+    (n,) = r.unpack(_U64, "the camera count")
+    cameras: Dict[int, ColmapCamera] = {}
+    for k in range(n):  # per camera
+        camera_id, model_id, width, height = r.unpack(_CAMERA_HEAD, f"camera {k}")
+        model = _MODEL_NAMES.get(model_id)
+        if model is None:
+            raise ValueError(f"{path}: camera {camera_id} has model id {model_id}, unknown to litevggt "
+                             f"(known: {sorted(_MODEL_NAMES)}); its parameter count, so the file, cannot be read")
+        params = r.array("<f8", _MODELS[model][1], f"camera {camera_id} params")
+        try:
+            cam = ColmapCamera(camera_id, model, width, height, params.astype(np.float64))
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+        if cam.camera_id in cameras:
+            raise ValueError(f"{path}: duplicate CAMERA_ID {cam.camera_id}")
+        cameras[cam.camera_id] = cam
+    r.done()
+    return cameras
+
+
+def _read_images_bin(path: Path) -> Dict[int, ColmapImage]:
+    r = _Bytes(path)
+    (n,) = r.unpack(_U64, "the image count")
+    images: Dict[int, ColmapImage] = {}
+    for k in range(n):  # per image; its 2D points in one structured array
+        image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = r.unpack(_IMAGE_HEAD, f"image {k}")
+        raw = r.cstring(f"image {image_id} name")
+        try:
+            name = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError(f"{path}: image {image_id} name {raw!r} is not UTF-8") from None
+        (n2d,) = r.unpack(_U64, f"image {image_id} point count")
+        p2d = r.array(_POINT2D, n2d, f"image {image_id} 2D points")
+        try:
+            im = ColmapImage(image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), camera_id, name,
+                             p2d["xy"].astype(np.float64), p2d["point3d_id"].astype(np.int64))
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+        if im.image_id in images:
+            raise ValueError(f"{path}: duplicate IMAGE_ID {im.image_id}")
+        images[im.image_id] = im
+    r.done()
+    return images
+
+
+def _track_lengths(data: bytes, M: int, path: Path) -> np.ndarray:
+    """``[M]`` track lengths of ``points3D.bin``'s records (``data`` after the count).
+
+    Record j starts where record j - 1's track ends, so the record starts are a chain through the file.
+    When the file size fits records with one common track length (every model written without tracks,
+    for instance) all lengths are checked at once. Otherwise the chain is walked: one integer read per
+    point, the only per-point Python step of the reader. (A vectorised walk -- pointer doubling over
+    every byte offset -- costs ``O(bytes * log M)`` time and 4-8 bytes of index per file byte: ~35x
+    slower than this walk for 250k points, and out of memory for dense models.)
+    """
+    F, head, elem = len(data), _POINT3D_HEAD.itemsize, _TRACK_ELEM.itemsize
+    at = _POINT3D_HEAD.fields["track_length"][1]  # offset of track_length in a record
+    if M == 0:
+        if F:
+            raise ValueError(f"{path}: {F} bytes left after a point count of 0")
+        return np.zeros(0, dtype=np.int64)
+    if F < head:
+        raise ValueError(f"{path}: truncated: {F} bytes for {M} points")
+    L0 = int.from_bytes(data[at: at + 8], "little")
+    size = head + elem * L0
+    if M * size == F:
+        lengths = np.ndarray((M,), dtype="<u8", buffer=data, offset=at, strides=(size,))
+        if (lengths == L0).all():
+            return np.full(M, L0, dtype=np.int64)
+    lengths = np.empty(M, dtype=np.int64)
+    o, from_bytes = 0, int.from_bytes
+    for j in range(M):  # per point: only the offset walk (see the docstring)
+        if o + head > F:
+            raise ValueError(f"{path}: truncated: point {j} of {M} starts at byte {o + 8} of {F + 8}")
+        n = from_bytes(data[o + at: o + at + 8], "little")
+        lengths[j] = n
+        o += head + elem * n
+    if o != F:
+        raise ValueError(f"{path}: the records of {M} points need {o + 8} bytes; the file has {F + 8}")
+    return lengths
+
+
+def _read_points3d_bin(path: Path) -> ColmapPoints3D:
+    r = _Bytes(path)
+    (M,) = r.unpack(_U64, "the point count")
+    data = r.data[r.pos:]
+    if M > len(data) // _POINT3D_HEAD.itemsize:
+        raise ValueError(f"{path}: truncated: {len(data)} bytes cannot hold {M} points")
+    lengths = _track_lengths(data, M, path)  # [M]
+    body = np.frombuffer(data, dtype=np.uint8)
+    if int(lengths.sum()) == 0:
+        head, track = body.view(_POINT3D_HEAD), np.zeros(0, dtype=_TRACK_ELEM)
+    else:
+        mask = _head_mask(M, lengths)
+        head, track = body[mask].view(_POINT3D_HEAD), body[~mask].view(_TRACK_ELEM)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)  # [M + 1]
+    if M and head["id"].max() >= 2 ** 63:
+        raise ValueError(f"{path}: point ids must be < 2^63")
+    return ColmapPoints3D(head["id"].astype(np.int64), head["xyz"].astype(np.float64), head["rgb"].copy(),
+                          head["error"].astype(np.float64), offsets, track["image_id"].astype(np.int64),
+                          track["point2d_idx"].astype(np.int64))
+
+
+def read_colmap_binary(folder: PathLike) -> Tuple[Dict[int, ColmapCamera], Dict[int, ColmapImage], ColmapPoints3D]:
+    """Read a COLMAP binary model (``cameras.bin``, ``images.bin``, ``points3D.bin``).
+
+    Layout as in :func:`write_colmap_binary`; numbers as they stand in the files (COLMAP
+    conventions). Other files of COLMAP >= 3.12 (``rigs.bin``, ``frames.bin``) are not read: poses come
+    from ``images.bin``.
+
+    Returns:
+        ``(cameras {camera_id: ColmapCamera}, images {image_id: ColmapImage}, points3d ColmapPoints3D)``;
+        a missing ``points3D.bin`` gives no points.
+
+    Raises:
+        FileNotFoundError: no ``cameras.bin`` or ``images.bin``.
+        ValueError: a truncated or malformed file (named), an unknown camera model id.
+    """
+    folder = Path(folder)
+    for name in ("cameras.bin", "images.bin"):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"{folder / name} not found: not a COLMAP binary model folder")
+    cameras = _read_cameras_bin(folder / "cameras.bin")
+    images = _read_images_bin(folder / "images.bin")
+    p3d = folder / "points3D.bin"
+    points3d = _read_points3d_bin(p3d) if p3d.is_file() else ColmapPoints3D.empty()
+    return cameras, images, points3d
+
+
+def _model_format(folder: Path) -> Optional[str]:
+    """``"bin"`` / ``"txt"`` when ``cameras.*`` and ``images.*`` of that format exist (binary first)."""
+    complete = [ext for ext in ("bin", "txt") if all((folder / f"{n}.{ext}").is_file() for n in _FILES[:2])]
+    if len(complete) == 2:
+        logger.warning("%s holds a binary and a text COLMAP model; reading the binary one (as COLMAP does)", folder)
+    return complete[0] if complete else None
+
+
+def read_colmap_records(folder: PathLike) -> Tuple[Dict[int, ColmapCamera], Dict[int, ColmapImage], ColmapPoints3D]:
+    """Read a COLMAP model in either format: ``.bin`` files if present, else ``.txt`` (as COLMAP does).
+
+    Returns what :func:`read_colmap_binary` / :func:`read_colmap_text` return. A folder holding both
+    formats is read as binary, with a warning in the log.
+
+    Raises:
+        ValueError: the folder holds neither ``cameras.bin`` + ``images.bin`` nor ``cameras.txt`` +
+            ``images.txt``.
+    """
+    folder = Path(folder)
+    fmt = _model_format(folder)
+    if fmt is None:
+        present = sorted(p.name for p in folder.iterdir())[:10] if folder.is_dir() else "no such folder"
+        raise ValueError(f"{folder} holds no COLMAP model (cameras + images as .bin or .txt); found: {present}")
+    return read_colmap_binary(folder) if fmt == "bin" else read_colmap_text(folder)
+
+
+# ------------------------------------------------------------------------------------------------
+# image names
+# ------------------------------------------------------------------------------------------------
+def _check_name_chars(name: str, what: str) -> None:
+    bad = _BAD_NAME_CHARS.search(name)
+    if bad:
+        raise ValueError(f"{what} {name!r} contains {bad.group()!r} (whitespace or a control character), which "
+                         f"COLMAP cannot store; use litevggt.io.colmap_image_names(names) for storable names")
+
+
+def _check_unique_names(names: Sequence[str], what: str) -> None:
+    seen: set = set()
+    for name in names:  # per image
+        if name in seen:
+            raise ValueError(f"{what}: name {name!r} appears more than once; COLMAP needs unique image names; "
+                             f"use litevggt.io.colmap_image_names(names) for unique names")
+        seen.add(name)
+
+
+def colmap_image_names(names: Sequence[str]) -> List[str]:
+    """Deterministic, unique image names that both COLMAP formats can store (one per name, order kept).
+
+    1. Every whitespace or control character (space, tab, newline, NUL, ``\\x7f``, Unicode spaces, ...)
+       becomes ``_``; other characters, ``/`` included, are kept.
+    2. Names are made unique: a name that needed no change keeps it (its first occurrence); then the
+       first name to arrive at each cleaned name keeps that; every other one gets ``_2``, ``_3``, ...
+       inserted before its extension (``IMG_0001.jpg`` -> ``IMG_0001_2.jpg``), skipping any result
+       that equals an input name or a name already given out.
+
+    So ``["a b.jpg", "a_b.jpg", "x.jpg", "x.jpg"]`` gives ``["a_b_2.jpg", "a_b.jpg", "x.jpg", "x_2.jpg"]``.
+    Comparison is case-sensitive, as COLMAP's.
+
+    Args:
+        names: image names (e.g. file names; several may be equal).
+
+    Returns:
+        ``len(names)`` distinct names without whitespace or control characters.
+
+    Raises:
+        TypeError: ``names`` is a single string, or an item is not a string.
+        ValueError: an empty name.
+    """
+    if isinstance(names, (str, bytes)):
+        raise TypeError(f"names must be a sequence of strings; got a single string {names!r}")
+    names = list(names)
+    for i, n in enumerate(names):  # per image
+        if not isinstance(n, str):
+            raise TypeError(f"names[{i}] must be a string; got {type(n).__name__}")
+        if not n:
+            raise ValueError(f"names[{i}] is empty; COLMAP needs a non-empty image name")
+    clean = [_BAD_NAME_CHARS.sub("_", n) for n in names]
+    out: List[Optional[str]] = [None] * len(names)
+    taken = set(names) | set(clean)  # no generated name may equal one of these
+    owner: Dict[str, int] = {}
+    for i, (n, c) in enumerate(zip(names, clean)):  # names already storable keep themselves
+        if n == c and c not in owner:
+            owner[c] = i
+    for i, c in enumerate(clean):  # then the first arrival at each cleaned name
+        if c not in owner:
+            owner[c] = i
+    for c, i in owner.items():
+        out[i] = c
+    for i, c in enumerate(clean):  # the rest: _2, _3, ... before the extension
+        if out[i] is not None:
+            continue
+        stem, ext = posixpath.splitext(c)
+        k = 2
+        while f"{stem}_{k}{ext}" in taken:
+            k += 1
+        out[i] = f"{stem}_{k}{ext}"
+        taken.add(out[i])
+    return [str(n) for n in out]
+
+
+# ------------------------------------------------------------------------------------------------
 # high level: litevggt arrays <-> model
 # ------------------------------------------------------------------------------------------------
 def _rotation_check(R: np.ndarray) -> None:
@@ -547,24 +985,45 @@ def write_colmap_model(
     colors: Any,
     tracks: Optional[ColmapTracks] = None,
     errors: Any = None,
+    binary: bool = True,
 ) -> None:
-    """Write litevggt cameras and a point cloud as a COLMAP text model (see the module conventions).
+    """Write litevggt cameras and a point cloud as a COLMAP model (see the module conventions).
+
+    Binary (``cameras.bin``, ``images.bin``, ``points3D.bin``; :func:`write_colmap_binary`) by default,
+    text (``*.txt``; :func:`write_colmap_text`) with ``binary=False``. Only the three files of the
+    chosen format are written: files of the other format already in ``folder`` are left as they are
+    (a warning is logged, since COLMAP and :func:`read_colmap_model` read ``.bin`` first), and so are
+    ``rigs.*`` / ``frames.*`` of COLMAP >= 3.12 (also with a warning: COLMAP would pair them with the
+    new model).
+
+    Names are checked, never changed: each must be non-empty, free of whitespace and control
+    characters, and unique. Pass ``colmap_image_names(names)`` to get such names from any names.
 
     Args:
         folder: output folder (created).
         extrinsics: ``[S, 3, 4]`` (or ``[S, 4, 4]``) camera-from-world, OpenCV axes.
         intrinsics: ``[S, 3, 3]``, zero skew, litevggt pixel convention (``cx, cy`` get ``+0.5``).
         image_size_hw: ``(H, W)`` for all frames or ``[S, 2]`` per frame.
-        names: ``S`` image file names (no whitespace; COLMAP cannot store it).
+        names: ``S`` unique image file names without whitespace or control characters.
         points: ``[M, 3]`` finite world points.
         colors: ``[M, 3]`` uint8 or float in ``[0, 1]``.
         tracks: optional :class:`ColmapTracks` (observations of the points, litevggt pixel convention);
-            without it every image's 2D points line is empty and every track is empty.
+            without it every image has no 2D points and every track is empty.
         errors: ``[M]`` reprojection errors, or None for COLMAP's "unknown" (``-1``).
+        binary: write the binary model (default) or, if False, the text model.
+
+    Raises:
+        ValueError: wrong shapes, non-rotations, skewed intrinsics, bad tracks, a name with whitespace
+            or a control character, duplicate names (the offending name is given).
     """
     E, K = _check_cameras(extrinsics, intrinsics)
     S = E.shape[0]
     names = _check_names(names, S)
+    for i, name in enumerate(names):  # per frame
+        if not name:
+            raise ValueError(f"names[{i}] is empty; COLMAP needs a non-empty image name")
+        _check_name_chars(name, f"names[{i}]")
+    _check_unique_names(names, "names")
     hw = _image_sizes(image_size_hw, S)
     if (K[:, 0, 1] != 0).any() or (K[:, 1, 0] != 0).any() or (K[:, 2] != [0.0, 0.0, 1.0]).any():
         raise ValueError("intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (PINHOLE has no skew)")
@@ -623,20 +1082,38 @@ def write_colmap_model(
     track_offsets = np.concatenate([[0], np.cumsum(np.bincount(p_idx, minlength=M))])  # [M + 1]
     points3d = ColmapPoints3D(np.arange(1, M + 1), pts, _colors_uint8(col, "colors"), err,
                               track_offsets, f_idx[by_point] + 1, point2d_idx[by_point])
-    write_colmap_text(folder, cameras, images, points3d)
+    folder = Path(folder)
+    _warn_other_files(folder, "bin" if binary else "txt")
+    (write_colmap_binary if binary else write_colmap_text)(folder, cameras, images, points3d)
+
+
+def _warn_other_files(folder: Path, ext: str) -> None:
+    """Log the model files in ``folder`` that writing the ``ext`` model leaves in place."""
+    other = "txt" if ext == "bin" else "bin"
+    names = [f"{n}.{other}" for n in _FILES] + [f"{n}.{e}" for n in ("rigs", "frames") for e in ("bin", "txt")]
+    stale = [name for name in names if (folder / name).is_file()]
+    if stale:
+        logger.warning("%s already holds %s, which writing the %s model leaves in place; COLMAP and "
+                       "litevggt read .bin before .txt, and COLMAP pairs rigs/frames files with the model",
+                       folder, stale, ext)
 
 
 def read_colmap_model(folder: PathLike) -> ColmapModel:
-    """Read a COLMAP text model into litevggt arrays (inverse of :func:`write_colmap_model`).
+    """Read a COLMAP model (binary or text, see :func:`read_colmap_records`) into litevggt arrays.
 
-    Frames are sorted by image id, points keep the file order. Intrinsics are the pinhole part of
-    each image's camera with ``cx, cy`` shifted by ``-0.5``; distortion parameters are dropped.
+    The inverse of :func:`write_colmap_model`. Frames are sorted by image id, points keep the file
+    order. Intrinsics are the pinhole part of each image's camera with ``cx, cy`` shifted by
+    ``-0.5``; distortion parameters are dropped.
+
+    Raises:
+        ValueError: no model in ``folder``; images referring to missing cameras; tracks referring to
+            missing images or 2D points.
     """
-    cameras, images, p3d = read_colmap_text(folder)
+    cameras, images, p3d = read_colmap_records(folder)
     imgs = [images[k] for k in sorted(images)]
     missing = sorted({im.camera_id for im in imgs} - set(cameras))
     if missing:
-        raise ValueError(f"{folder}: images refer to cameras {missing[:5]} not in cameras.txt")
+        raise ValueError(f"{folder}: images refer to cameras {missing[:5]} not in the cameras file")
     S = len(imgs)
     image_ids = np.array([im.image_id for im in imgs], dtype=np.int64)
     extrinsics = np.stack([im.camera_from_world for im in imgs]) if S else np.zeros((0, 3, 4))
@@ -650,7 +1127,7 @@ def read_colmap_model(folder: PathLike) -> ColmapModel:
     first2d = np.cumsum(n2d) - n2d  # [S] first 2D point of each image in xys
     frame = np.searchsorted(image_ids, p3d.track_image_ids)  # [K]
     if p3d.track_image_ids.size and ((frame >= S) | (image_ids[frame.clip(0, S - 1)] != p3d.track_image_ids)).any():
-        raise ValueError(f"{folder}: points3D tracks refer to images not in images.txt")
+        raise ValueError(f"{folder}: points3D tracks refer to images not in the images file")
     if p3d.track_image_ids.size and ((p3d.track_point2d_idx < 0) | (p3d.track_point2d_idx >= n2d[frame])).any():
         raise ValueError(f"{folder}: points3D tracks have POINT2D_IDX outside their image's 2D points")
     point_index = np.repeat(np.arange(len(p3d)), p3d.track_lengths)  # [K]

@@ -23,7 +23,7 @@ import os
 import re
 import uuid
 from pathlib import Path, PurePosixPath
-from typing import IO, Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import IO, Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
@@ -60,6 +60,12 @@ def atomic_write(path: PathLike, mode: str = "w", *, fsync: bool = False, encodi
     atomic rename on the same file system). If the body raises, the temporary file is closed and
     removed and the exception propagates; an existing file at ``path`` is left untouched.
 
+    An ``OSError`` while opening, writing, flushing or renaming (a full disk: ``ENOSPC``, a read-only
+    folder: ``EACCES`` / ``EROFS``, ...) -- also one raised by ``f.write`` in the body -- is re-raised
+    as ``OSError(errno, "cannot write <path>: <strerror>")`` naming the final path, with the same
+    ``errno`` (so it is still e.g. a ``PermissionError``) and the original error as ``__cause__``;
+    the temporary file is removed first.
+
     Args:
         path: final file name; its folder must exist.
         mode: ``"w"`` (text, UTF-8, ``"\\n"`` line ends on every platform) or ``"wb"``.
@@ -74,7 +80,10 @@ def atomic_write(path: PathLike, mode: str = "w", *, fsync: bool = False, encodi
     path = Path(path)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     kwargs: Dict[str, Any] = {} if mode == "wb" else {"encoding": encoding, "newline": "\n"}
-    f = open(tmp, mode.replace("w", "x"), **kwargs)
+    try:
+        f = open(tmp, mode.replace("w", "x"), **kwargs)
+    except OSError as e:
+        raise _write_error(path, e) from e
     try:
         yield f
         f.flush()
@@ -82,11 +91,21 @@ def atomic_write(path: PathLike, mode: str = "w", *, fsync: bool = False, encodi
             os.fsync(f.fileno())
         f.close()
         os.replace(tmp, path)
-    except BaseException:
-        f.close()
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as e:
+        with contextlib.suppress(OSError):  # closing flushes again, which fails again on a full disk
+            f.close()
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise _write_error(path, e) from e
         raise
+
+
+def _write_error(path: Path, e: OSError) -> OSError:
+    """``OSError(errno, "cannot write <path>: <strerror>")``; ``OSError`` picks the errno's subclass."""
+    if e.errno is None:
+        return OSError(f"cannot write {path}: {e}")
+    return OSError(e.errno, f"cannot write {path}: {e.strerror or os.strerror(e.errno)}")
 
 
 def _to_numpy(x: Any, name: str) -> np.ndarray:
@@ -188,18 +207,36 @@ def unique_stems(names: Sequence[str]) -> List[str]:
 # ------------------------------------------------------------------------------------------------
 # cameras JSON
 # ------------------------------------------------------------------------------------------------
+_FRAME_KEYS = ("name", "width", "height", "intrinsics", "camera_from_world", "world_from_camera")
+_DOC_KEYS = ("convention", "frames")
+
+
+def _json_default(x: Any) -> Any:
+    """numpy arrays and scalars (and torch tensors) -> lists / Python numbers for ``json.dumps``."""
+    if isinstance(x, np.ndarray) or (hasattr(x, "detach") and hasattr(x, "cpu")):
+        return _to_numpy(x, "value").tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
 def write_cameras_json(
     path: PathLike,
     extrinsics: Any,
     intrinsics: Any,
     names: Sequence[str],
     image_size_hw: Any,
+    frame_extra: Optional[Sequence[Mapping[str, Any]]] = None,
+    meta: Optional[Mapping[str, Any]] = None,
 ) -> None:
     """Write all cameras to one JSON file.
 
-    Layout: ``{"convention": {...}, "frames": [{"name", "width", "height", "intrinsics" (3x3),
-    "camera_from_world" (4x4), "world_from_camera" (4x4)}, ...]}``; the numbers are written with
-    Python's shortest round-trip ``repr``, so :func:`read_cameras_json` gives them back exactly.
+    Layout: ``{"convention": {...}, **meta, "frames": [{"name", "width", "height", "intrinsics" (3x3),
+    "camera_from_world" (4x4), "world_from_camera" (4x4), **frame_extra[i]}, ...]}``; the numbers are
+    written with Python's shortest round-trip ``repr``, so :func:`read_cameras_json` gives them back
+    exactly.
 
     Args:
         path: output file (its folder is created).
@@ -207,38 +244,88 @@ def write_cameras_json(
         intrinsics: ``[S, 3, 3]``, pixel centres at integer coordinates.
         names: ``S`` image names, written as given.
         image_size_hw: ``(H, W)`` for all frames or ``[S, 2]`` per frame.
+        frame_extra: ``S`` mappings (one per frame, e.g. ``{"original_name": ..., "colmap_name": ...,
+            "model_region": ..., "model_intrinsics": ...}``) merged into each frame's record, or None.
+            Their keys must be strings other than the six standard keys above. Values must be
+            JSON-serialisable; numpy arrays / scalars and torch tensors are written as lists / numbers
+            (and read back as such); non-finite floats are refused (JSON has no NaN).
+        meta: a mapping merged into the top level (keys other than ``"convention"`` and ``"frames"``;
+            values as for ``frame_extra``), or None.
+
+    Raises:
+        ValueError: wrong shapes; ``frame_extra`` not ``S`` mappings; a key that clashes with a
+            standard key; a non-finite float in the extras.
+        TypeError: a value that cannot be written as JSON.
     """
     E, K = _check_cameras(extrinsics, intrinsics)
     S = E.shape[0]
     names = _check_names(names, S)
     hw = _image_sizes(image_size_hw, S)
+    extras = _check_extras(frame_extra, S)
+    top = _check_meta(meta)
     cam_from_world = np.zeros((S, 4, 4))
     cam_from_world[:, :3, :] = E
     cam_from_world[:, 3, 3] = 1.0
     world_from_cam = closed_form_inverse_se3(E)  # [S, 4, 4] float64
-    doc = {
+    doc: Dict[str, Any] = {
         "convention": {
             "camera_from_world": "X_cam = R @ X_world + t; OpenCV camera axes (x right, y down, z forward)",
             "intrinsics": "pinhole K in pixels; pixel centres at integer coordinates (pixel u is at u)",
         },
-        "frames": [
-            {
-                "name": names[i],
-                "width": int(hw[i, 1]),
-                "height": int(hw[i, 0]),
-                "intrinsics": K[i].tolist(),
-                "camera_from_world": cam_from_world[i].tolist(),
-                "world_from_camera": world_from_cam[i].tolist(),
-            }
-            for i in range(S)  # per frame
-        ],
     }
+    doc.update(top)
+    doc["frames"] = [
+        {
+            "name": names[i],
+            "width": int(hw[i, 1]),
+            "height": int(hw[i, 0]),
+            "intrinsics": K[i].tolist(),
+            "camera_from_world": cam_from_world[i].tolist(),
+            "world_from_camera": world_from_cam[i].tolist(),
+            **extras[i],
+        }
+        for i in range(S)  # per frame
+    ]
+    try:  # serialise before opening the file: a bad value leaves nothing behind
+        text = json.dumps(doc, indent=1, default=_json_default, allow_nan=False)
+    except ValueError as e:
+        raise ValueError(f"frame_extra / meta hold a non-finite float, which JSON cannot store: {e}") from None
+    except TypeError as e:
+        raise TypeError(f"frame_extra / meta hold a value that cannot be written as JSON: {e}") from None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path, "w") as f:
-        json.dump(doc, f, indent=1)
+        f.write(text)
         f.write("\n")
     logger.debug("wrote %d cameras to %s", S, path)
+
+
+def _check_extras(frame_extra: Optional[Sequence[Mapping[str, Any]]], S: int) -> List[Dict[str, Any]]:
+    if frame_extra is None:
+        return [{} for _ in range(S)]
+    if isinstance(frame_extra, Mapping) or isinstance(frame_extra, (str, bytes)):
+        raise TypeError(f"frame_extra must be a sequence of {S} mappings (one per frame); got a "
+                        f"{type(frame_extra).__name__}")
+    extras = list(frame_extra)
+    if len(extras) != S or not all(isinstance(x, Mapping) for x in extras):
+        raise ValueError(f"frame_extra must be {S} mappings (one per frame); got {len(extras)} items of types "
+                         f"{sorted({type(x).__name__ for x in extras})}")
+    for i, x in enumerate(extras):  # per frame
+        bad = [k for k in x if not isinstance(k, str) or k in _FRAME_KEYS]
+        if bad:
+            raise ValueError(f"frame_extra[{i}] keys must be strings other than {list(_FRAME_KEYS)}; got {bad!r}")
+    return [dict(x) for x in extras]
+
+
+def _check_meta(meta: Optional[Mapping[str, Any]]) -> Dict[str, Any]:
+    if meta is None:
+        return {}
+    if not isinstance(meta, Mapping):
+        raise TypeError(f"meta must be a mapping or None; got {type(meta).__name__}")
+    bad = [k for k in meta if not isinstance(k, str) or k in _DOC_KEYS]
+    if bad:
+        raise ValueError(f"meta keys must be strings other than {list(_DOC_KEYS)}; got {bad!r}")
+    return dict(meta)
 
 
 def read_cameras_json(path: PathLike) -> Dict[str, Any]:
@@ -246,7 +333,10 @@ def read_cameras_json(path: PathLike) -> Dict[str, Any]:
 
     Returns:
         ``{"names": list[str], "intrinsics": [S, 3, 3], "camera_from_world": [S, 4, 4],
-        "world_from_camera": [S, 4, 4], "image_size_hw": int64 [S, 2]}`` (float64 arrays).
+        "world_from_camera": [S, 4, 4], "image_size_hw": int64 [S, 2], "frames_extra": list of S dicts
+        (each frame's keys other than the standard six, i.e. what ``frame_extra`` wrote; empty dicts
+        when none were written),
+        "meta": dict (top-level keys other than ``convention`` and ``frames``)}`` (float64 arrays).
     """
     with open(path, encoding="utf-8") as f:
         doc = json.load(f)
@@ -258,8 +348,10 @@ def read_cameras_json(path: PathLike) -> Dict[str, Any]:
             "camera_from_world": np.array([fr["camera_from_world"] for fr in frames], dtype=np.float64).reshape(-1, 4, 4),
             "world_from_camera": np.array([fr["world_from_camera"] for fr in frames], dtype=np.float64).reshape(-1, 4, 4),
             "image_size_hw": np.array([[fr["height"], fr["width"]] for fr in frames], dtype=np.int64).reshape(-1, 2),
+            "frames_extra": [{k: v for k, v in fr.items() if k not in _FRAME_KEYS} for fr in frames],
+            "meta": {k: v for k, v in doc.items() if k not in _DOC_KEYS},
         }
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise ValueError(f"{path} is not a cameras file written by write_cameras_json: {e!r}") from None
 
 
@@ -400,6 +492,41 @@ def _images_hwc(images: Any, S: int, H: int, W: int) -> np.ndarray:
     raise ValueError(f"images must be [S, 3, H, W] or [S, H, W, 3] with (S, H, W) = {(S, H, W)}; got {tuple(a.shape)}")
 
 
+def _positive_int(x: Any, name: str) -> Optional[int]:
+    if x is None:
+        return None
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < 1:
+        raise ValueError(f"{name} must be a positive integer or None; got {x!r}")
+    return int(x)
+
+
+def _voxel_first(points: np.ndarray, voxel_size: float, priority: Optional[np.ndarray]) -> np.ndarray:
+    """Indices (ascending) of one point per occupied voxel: the highest ``priority``, ties and no
+    priority -> the first one.
+
+    Args:
+        points: ``[n, 3]`` finite float64.
+        voxel_size: edge length ``> 0``.
+        priority: ``[n]`` or None.
+    """
+    v = np.floor(points / voxel_size)  # [n, 3] voxel coordinates, still float
+    if v.size and np.abs(v).max() >= 2.0 ** 52:
+        raise ValueError(f"voxel_size = {voxel_size!r} is too small for points as far as {np.abs(points).max():.3g} "
+                         f"from the origin (voxel coordinates beyond 2^52)")
+    v = v.astype(np.int64)
+    order = np.arange(points.shape[0]) if priority is None else np.argsort(-priority, kind="stable")  # [n]
+    v = v[order]
+    lo = v.min(axis=0) if v.size else np.zeros(3, np.int64)
+    span = (v.max(axis=0) - lo + 1) if v.size else np.ones(3, np.int64)
+    if int(span[0]) * int(span[1]) * int(span[2]) < 2 ** 63:  # one int64 key per voxel
+        d = v - lo  # [n, 3] >= 0
+        key = (d[:, 0] * span[1] + d[:, 1]) * span[2] + d[:, 2]  # [n]
+        _, first = np.unique(key, return_index=True)
+    else:  # a huge extent: compare the rows themselves (slower)
+        _, first = np.unique(v, axis=0, return_index=True)
+    return np.sort(order[first])
+
+
 def points_from_depth(
     depth: Any,
     extrinsics: Any,
@@ -409,6 +536,8 @@ def points_from_depth(
     conf_threshold: float = 0.0,
     max_points: Optional[int] = None,
     generator: Optional[np.random.Generator] = None,
+    max_points_per_frame: Optional[int] = None,
+    voxel_size: Optional[float] = None,
 ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """World point cloud (with colours) from depth maps and cameras, vectorised over all pixels.
 
@@ -421,7 +550,15 @@ def points_from_depth(
        are dropped;
     2. ``conf_threshold = P`` drops the lowest ``P`` percent of the remaining pixels' confidences
        (kept: ``conf >= np.percentile(conf, P)`` over those pixels, all frames together, as VGGT's demo);
-    3. ``max_points`` keeps a uniform random subset without replacement, in pixel order.
+    3. ``max_points_per_frame = n``: each frame keeps a uniform random subset of at most ``n`` of its
+       remaining pixels (without replacement; frames with fewer keep all);
+    4. ``voxel_size = v``: one point per occupied world voxel ``floor(X / v)`` (all frames together):
+       the one with the highest confidence if ``conf`` is given (ties: the first in pixel order), else
+       the first in pixel order;
+    5. ``max_points`` keeps a uniform random subset of the rest, without replacement.
+
+    Points are returned in pixel order (frame, row, column) whatever the selection. Steps 3 and 5 draw
+    from ``generator`` (step 3 frame by frame, then step 5), so a given generator state gives one result.
 
     Args:
         depth: ``[S, H, W]`` or ``[S, H, W, 1]``.
@@ -430,9 +567,11 @@ def points_from_depth(
         images: ``[S, 3, H, W]`` or ``[S, H, W, 3]``, uint8 or float in ``[0, 1]``; None for no colours.
         conf: ``[S, H, W]`` or ``[S, H, W, 1]`` confidence, or None.
         conf_threshold: percentile ``P`` in ``[0, 100)``; 0 keeps every valid pixel. Needs ``conf`` when > 0.
-        max_points: cap on the number of points, or None for no cap.
-        generator: numpy Generator for the subsample; None uses ``np.random.default_rng(0)`` (so the
+        max_points: cap on the total number of points, or None for no cap.
+        generator: numpy Generator for the random subsets; None uses ``np.random.default_rng(0)`` (so the
             result is reproducible by default).
+        max_points_per_frame: positive cap on the points of each frame, or None for no cap.
+        voxel_size: positive finite voxel edge length in world units, or None for no voxel thinning.
 
     Returns:
         ``(points float32 [M, 3], colors uint8 [M, 3] or None)``.
@@ -446,9 +585,16 @@ def points_from_depth(
         raise ValueError("conf_threshold > 0 needs conf")
     if max_points is not None and (isinstance(max_points, bool) or int(max_points) != max_points or max_points < 1):
         raise ValueError(f"max_points must be a positive integer or None; got {max_points!r}")
+    per_frame = _positive_int(max_points_per_frame, "max_points_per_frame")
+    if voxel_size is not None:
+        if (isinstance(voxel_size, (bool, np.bool_)) or not isinstance(voxel_size, (int, float, np.number))
+                or not np.isfinite(voxel_size) or voxel_size <= 0):
+            raise ValueError(f"voxel_size must be a positive finite number or None; got {voxel_size!r}")
+        voxel_size = float(voxel_size)
 
     world = unproject_depth_map_to_point_map(d, E, K)  # [S, H, W, 3] float64
     valid = np.isfinite(d) & (d > 0) & np.isfinite(world).all(-1)  # [S, H, W]
+    c = None
     if conf is not None:
         c = _squeeze_maps(conf, "conf", S)
         if c.shape != d.shape:
@@ -458,9 +604,21 @@ def points_from_depth(
             threshold = np.percentile(c[valid], conf_threshold)
             valid &= c >= threshold
 
-    idx = np.flatnonzero(valid)  # [M] into S*H*W
+    rng = np.random.default_rng(0) if generator is None else generator
+    idx = np.flatnonzero(valid)  # [M] into S*H*W, ascending
+    if per_frame is not None:
+        bounds = np.searchsorted(idx, np.arange(S + 1) * (H * W))  # [S + 1] frame i owns idx[b_i:b_i+1]
+        parts = []
+        for i in range(S):  # per frame
+            part = idx[bounds[i]: bounds[i + 1]]
+            if part.size > per_frame:
+                part = part[np.sort(rng.choice(part.size, size=per_frame, replace=False))]
+            parts.append(part)
+        idx = np.concatenate(parts) if parts else idx
+    if voxel_size is not None and idx.size:
+        priority = None if c is None else c.reshape(-1)[idx].astype(np.float64)
+        idx = idx[_voxel_first(world.reshape(-1, 3)[idx], voxel_size, priority)]
     if max_points is not None and idx.size > max_points:
-        rng = np.random.default_rng(0) if generator is None else generator
         idx = np.sort(rng.choice(idx, size=int(max_points), replace=False))
     points = world.reshape(-1, 3)[idx].astype(np.float32)  # [M, 3]
     colors = None
