@@ -357,3 +357,19 @@ def test_signal_mid_export_keeps_the_previous_state(sig, code, scene_dir, tmp_pa
                         "--frames", "2", "--resolution", str(RES)], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == code and "nothing was written" in r.stderr, r.stderr
     assert not (tmp_path / "demo").exists() and list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_pycolmap_reads_the_cli_model_with_the_photos_cameras(tmp_path, capsys):
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap (in the test extra) reads the COLMAP output back")
+    d = _photos(tmp_path, (200, 150))
+    out = tmp_path / "rec"
+    assert run(["--quiet", "reconstruct", str(d), "--out", str(out), *TINY], capsys)[0] == 0
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    cams = read_cameras_json(out / "cameras.json")
+    assert rec.num_images() == 3 and rec.num_points3D() == json.loads((out / "summary.json").read_text())["points"]["sparse"]
+    for img in rec.images.values():
+        cam = rec.cameras[img.camera_id]
+        i = cams["names"].index(img.name)
+        assert (cam.width, cam.height) == (150, 200)
+        K = cams["intrinsics"][i]
+        np.testing.assert_allclose(cam.params, [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5], atol=1e-9)
