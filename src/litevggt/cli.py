@@ -178,6 +178,7 @@ class ResultDir:
     def __init__(self, out: Path, overwrite: bool) -> None:
         self.out = out
         self.staging: Path | None = None
+        self.staging_name: str | None = None  # kept after abort, to translate error messages
         self.committed = False
         if out.exists() and not out.is_dir():
             raise UserError(f"--out {str(out)!r} exists and is not a folder")
@@ -202,6 +203,7 @@ class ResultDir:
         try:
             parent.mkdir(parents=True, exist_ok=True)
             self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.litevggt-new-", dir=parent))
+            self.staging_name = str(self.staging)
             probe = self.staging / ".probe"
             probe.write_bytes(b"0" * 4096)
             probe.unlink()
@@ -490,8 +492,8 @@ def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
         except ImportError as e:
             raise UserError(str(e)) from e
     else:
-        logger.warning("no --ckpt: using RANDOM weights (tiny config, field of view fixed at 1 rad); the geometry "
-                       "is meaningless. Get the real model with --ckpt %s (needs internet or a downloaded model.pt: "
+        logger.warning("no --ckpt: using RANDOM weights (field of view fixed at 1 rad); the geometry is "
+                       "meaningless. Get the real model with --ckpt %s (needs internet or a downloaded model.pt: "
                        "https://huggingface.co/%s/resolve/main/model.pt)", DEFAULT_CKPT, DEFAULT_CKPT)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(0)
@@ -716,6 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--no-points-head", action="store_true", help="check as `reconstruct --no-points-head` would")
     sub.add_parser("bench", help="speed/memory benchmark (see litevggt bench --help)", add_help=False)
     sub.add_parser("eval", help="the paper's evaluations on a dataset folder (see litevggt eval --help)", add_help=False)
+    sub.add_parser("train", help="fine-tune or train with merging active (see litevggt train --help)", add_help=False)
     return ap
 
 
@@ -750,6 +753,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "eval":
         from .eval.runner import main as eval_main
         return eval_main(argv[1:])
+    if argv and argv[0] == "train":
+        from .train.cli import main as train_main
+        return train_main(argv[1:])
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
@@ -787,6 +793,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = str(e)
         if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
             msg += f" ({e.filename})"
+        if ctx.results is not None and ctx.results.staging_name:  # name the file as it would have been
+            msg = msg.replace(ctx.results.staging_name, str(ctx.results.out))
+        if ctx.results is not None and isinstance(e, OSError) and not isinstance(e, FileNotFoundError):
+            msg += f"; {ctx.results.state()}"
         print(f"litevggt: error: {msg}", file=sys.stderr)
         return 2
     except Exception as e:  # noqa: BLE001
