@@ -93,6 +93,7 @@ class MergeContext:
         self.scores: Tensor | None = None
         self.partition: Any = None
         self.plan: Any = None
+        self.plans: dict[int, Any] = {}  # global layer -> the plan it used in this forward
         self.generator = torch.Generator(device="cpu").manual_seed(cfg.seed)
         self.stats = MergeReport(total_tokens=S * (num_special + self.grid[0] * self.grid[1]))
 
@@ -105,25 +106,33 @@ class MergeContext:
         cfg = self.cfg
         if not cfg.merges_at(layer):
             return None
+        if layer in self.plans:  # activation checkpointing recomputes a block: the very same plan
+            return self.plans[layer]
         if self.plan is None or cfg.recompute_at(layer):
-            t0 = time.perf_counter()
-            B, N, C = metric.shape
-            h, w = self.grid
-            if cfg.uses_scores and self.scores is None:  # once per forward
-                patch = metric.view(B, self.S, -1, C)[:, :, self.num_special:]  # [B, S, h*w, C]
-                proj = None
-                if cfg.var_proj_dim and cfg.var_proj_dim < C:
-                    proj = ga_mod.make_projection(C, cfg.var_proj_dim, cfg.seed, metric.device, metric.dtype)
-                self.scores = ga_mod.ga_map(self.images, patch, cfg, proj, patch_size=self.patch_size)
-            if self.partition is None or not cfg.uses_scores:  # naive draws new anchors per plan
-                self.partition = plan_mod.build_partition(self.scores, self.num_special, cfg, self.generator,
-                                                          shape=(B, self.S, h, w), device=metric.device)
-            self.plan = plan_mod.match(self.partition, metric, cfg, self.generator)
-            self.stats.plan_time_s += time.perf_counter() - t0
-            self.stats.plan_layers.append(layer)
-            self.stats.plan_stats[layer] = self.plan.stats().as_dict()
+            with torch.no_grad():  # a plan is discrete (indices, counts): no gradient flows through it
+                self._build(layer, metric)
         self.stats.tokens_per_layer[layer] = int(self.plan.kept_len.max())
+        self.plans[layer] = self.plan
         return self.plan
+
+    def _build(self, layer: int, metric: Tensor) -> None:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        B, N, C = metric.shape
+        h, w = self.grid
+        if cfg.uses_scores and self.scores is None:  # once per forward
+            patch = metric.view(B, self.S, -1, C)[:, :, self.num_special:]  # [B, S, h*w, C]
+            proj = None
+            if cfg.var_proj_dim and cfg.var_proj_dim < C:
+                proj = ga_mod.make_projection(C, cfg.var_proj_dim, cfg.seed, metric.device, metric.dtype)
+            self.scores = ga_mod.ga_map(self.images, patch, cfg, proj, patch_size=self.patch_size)
+        if self.partition is None or not cfg.uses_scores:  # naive draws new anchors per plan
+            self.partition = plan_mod.build_partition(self.scores, self.num_special, cfg, self.generator,
+                                                      shape=(B, self.S, h, w), device=metric.device)
+        self.plan = plan_mod.match(self.partition, metric, cfg, self.generator)
+        self.stats.plan_time_s += time.perf_counter() - t0
+        self.stats.plan_layers.append(layer)
+        self.stats.plan_stats[layer] = self.plan.stats().as_dict()
 
 
 # ---------------------------------------------------------------------------------------- merged attention
@@ -198,12 +207,38 @@ class MergingBlockMixin:
     def forward(self, x: Tensor, pos: Tensor | None = None, *args: Any, **kwargs: Any) -> Tensor:
         ctx: MergeContext | None = getattr(self, _CTX_ATTR, None)
         layer = getattr(self, _LAYER_ATTR, 0)
+        if ctx is None:
+            # Activation checkpointing (torch.utils.checkpoint, non-reentrant: upstream's aggregator and
+            # ours) calls the block again in backward, after the aggregator's forward has dropped the
+            # context: the input tensor it passes is the one of the forward, which finds its context.
+            ctx = _recompute_context(self, x)
+        elif torch.is_grad_enabled():
+            _remember_context(self, x, ctx)
         if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
             return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
         y = self.norm1(x)  # [B, N, C]
         plan = ctx.plan_for(layer, y)
         x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+_RECOMPUTE_ATTR = "_litevggt_recompute"
+
+
+def _remember_context(block: nn.Module, x: Tensor, ctx: "MergeContext") -> None:
+    """Map the block's input tensor (weakly: nothing is kept alive) to the forward's context."""
+    from torch.utils.weak import WeakTensorKeyDictionary
+
+    table = block.__dict__.get(_RECOMPUTE_ATTR)
+    if table is None:
+        table = WeakTensorKeyDictionary()
+        block.__dict__[_RECOMPUTE_ATTR] = table
+    table[x] = ctx
+
+
+def _recompute_context(block: nn.Module, x: Tensor) -> "MergeContext | None":
+    table = block.__dict__.get(_RECOMPUTE_ATTR)
+    return None if table is None else table.get(x)
 
 
 class MergingAggregatorMixin:
@@ -294,7 +329,7 @@ def unpatch(model: nn.Module) -> nn.Module:
         parent = getattr(type(m), "_litevggt_parent", None)
         if parent is not None:
             m.__class__ = parent
-        for attr in (_MERGE_ATTR, _LAYER_ATTR, _CTX_ATTR, "last_merge_stats"):
+        for attr in (_MERGE_ATTR, _LAYER_ATTR, _CTX_ATTR, _RECOMPUTE_ATTR, "last_merge_stats"):
             if attr in m.__dict__:
                 delattr(m, attr)
     return model

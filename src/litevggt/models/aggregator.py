@@ -26,6 +26,10 @@ class Aggregator(nn.Module):
     forward(images [B, S, 3, H, W] in [0, 1]) -> (outputs, patch_start_idx), where outputs is a
     list of `depth` entries [B, S, P, 2C] (frame-block output | global-block output); entries
     not in ``cfg.kept_layers`` are None unless ``keep_all_layers`` (upstream behaviour).
+
+    ``gradient_checkpointing = True`` recomputes every frame and global block in backward (training
+    only; ``torch.utils.checkpoint`` with ``use_reentrant=False``), merged blocks with the very plan
+    of their forward.
     """
 
     def __init__(self, cfg: VGGTConfig) -> None:
@@ -45,6 +49,7 @@ class Aggregator(nn.Module):
         self.global_blocks = nn.ModuleList(make_block() for _ in range(cfg.depth))
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, C))
         self.register_token = nn.Parameter(torch.zeros(1, 2, cfg.num_register_tokens, C))
+        self.gradient_checkpointing = False  # recompute each block in backward (training memory)
         self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
         self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
@@ -66,6 +71,14 @@ class Aggregator(nn.Module):
             pos = patch_positions(B * S, (h, w), self.patch_start_idx, images.device)
         return tokens, pos, (h, w)
 
+    def _run(self, block: nn.Module, x: Tensor, pos: Tensor | None) -> Tensor:
+        """One block; with ``gradient_checkpointing`` in training, recomputed in backward (non-reentrant)."""
+        if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
+            from torch.utils.checkpoint import checkpoint
+
+            return checkpoint(block, x, pos, use_reentrant=False)
+        return block(x, pos)
+
     def forward(self, images: Tensor, keep_all_layers: bool | None = None) -> tuple[list[Tensor | None], int]:
         """Args:
             images: [B, S, 3, H, W] in [0, 1], H and W multiples of the patch size.
@@ -86,12 +99,12 @@ class Aggregator(nn.Module):
             for kind in cfg.aa_order:
                 for _ in range(cfg.aa_block_size):
                     if kind == "frame":
-                        tokens = self.frame_blocks[frame_idx](tokens.reshape(B * S, P, C), pos)  # [B*S, P, C]
+                        tokens = self._run(self.frame_blocks[frame_idx], tokens.reshape(B * S, P, C), pos)  # [B*S, P, C]
                         frame_out.append(tokens)
                         frame_idx += 1
                     else:
-                        tokens = self.global_blocks[global_idx](tokens.reshape(B, S * P, C),
-                                                                pos_global)  # [B, S*P, C]
+                        tokens = self._run(self.global_blocks[global_idx], tokens.reshape(B, S * P, C),
+                                           pos_global)  # [B, S*P, C]
                         global_out.append(tokens)
                         global_idx += 1
             for f, g in zip(frame_out, global_out):
