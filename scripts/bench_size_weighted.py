@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from litevggt.layers import Block, RotaryEmbedding2D, patch_positions
-from litevggt.lite import merged_attention
+from litevggt.merge import merged_attention
 from litevggt.merge import MergeConfig, build_partition, match
 
 

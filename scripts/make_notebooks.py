@@ -29,6 +29,7 @@ import matplotlib.pyplot as plt
 import litevggt
 from litevggt.data.synthetic import render_scene
 from litevggt.testing import randomize_weights
+torch.set_grad_enabled(False)  # inference only: the caller decides the grad mode
 
 CKPT = None  # e.g. "facebook/VGGT-1B" or "/path/to/model.pt"
 device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -96,6 +97,7 @@ from litevggt.data.synthetic import render_scene
 from litevggt.merge import MergeConfig, gradient_map, variance_map, normalize_per_frame, ga_map, build_partition, match
 from litevggt.merge.plan import TokenRole
 from litevggt.testing import randomize_weights
+torch.set_grad_enabled(False)  # inference only: the caller decides the grad mode
 
 cfg = litevggt.VGGTConfig.tiny(enable_track=False, depth=6, intermediate_layer_idx=(1, 3, 4, 5))
 model = randomize_weights(litevggt.VGGT(cfg), seed=0).eval()

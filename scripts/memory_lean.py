@@ -30,7 +30,8 @@ images = torch.rand(1, args["frames"], 3, args["size"], args["size"], generator=
 from litevggt.bench import proc_status_kib  # VmHWM: ru_maxrss is inherited over fork+exec on Linux
 before = proc_status_kib("VmRSS")
 t0 = time.perf_counter()
-out = model(images, keep_all_layers=args["keep_all"])
+with torch.inference_mode():
+    out = model(images, keep_all_layers=args["keep_all"])
 dt = time.perf_counter() - t0
 peak = proc_status_kib("VmHWM")
 print(json.dumps({"peak_rss_mib": peak / 1024, "rss_before_forward_mib": before / 1024,

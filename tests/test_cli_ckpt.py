@@ -107,7 +107,8 @@ def test_cli_outputs_are_the_checkpoints_predictions(scene_dir, tmp_path, full_s
     assert code == 0, err
     model = LiteVGGT.from_vggt(full_sd, config=VGGTConfig.tiny(enable_track=False, enable_point=False)).eval()
     paths = list_images(scene_dir)
-    pred = model(load_and_preprocess_images(paths, target_size=RES))
+    with torch.inference_mode():
+        pred = model(load_and_preprocess_images(paths, target_size=RES))
     for i, p in enumerate(paths):
         np.testing.assert_allclose(np.load(out / "depth" / f"{p.stem}.npy"), pred["depth"][0, i, ..., 0].numpy(),
                                    rtol=1e-5, atol=1e-6)

@@ -7,7 +7,7 @@ from torch import nn
 import litevggt
 from litevggt import LiteAggregator, LiteVGGT, MergeConfig, VGGT, VGGTConfig, merging_disabled, patch, unpatch
 from litevggt.layers import Block, RotaryEmbedding2D, patch_positions
-from litevggt.lite import merged_attention
+from litevggt.merge import merged_attention
 from litevggt.merge import plan as plan_mod
 from litevggt.checkpoint import save_checkpoint
 from conftest import load_case

@@ -23,10 +23,17 @@ def test_tiny_forward_shapes_and_speed_budget():
     assert (out["depth"] > 0).all() and (out["depth_conf"] > 1).all()
 
 
-def test_eval_runs_in_inference_mode():
+def test_the_caller_decides_the_grad_mode():
     model = VGGT(VGGTConfig.tiny(enable_track=False)).eval()
-    out = model(torch.rand(1, 2, 3, 28, 28))
-    assert out["depth"].is_inference()
+    x = torch.rand(1, 2, 3, 28, 28)
+    with torch.inference_mode():
+        inf = model(x)
+    assert inf["depth"].is_inference()
+    out = model(x)  # eval mode with autograd on: differentiable (e.g. for test-time optimisation)
+    assert out["depth"].requires_grad and not out["depth"].is_inference()
+    out["depth"].mean().backward()
+    assert model.aggregator.camera_token.grad is not None
+    torch.testing.assert_close(out["depth"].detach(), inf["depth"], rtol=0, atol=0)
 
 
 def test_every_parameter_gets_a_gradient():

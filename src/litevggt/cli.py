@@ -398,7 +398,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             t0 = time.perf_counter()
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
-            with autocast_for(device):
+            with torch.inference_mode(), autocast_for(device):
                 pred = model(images.to(device))
             if device.type == "cuda":
                 torch.cuda.synchronize(device)

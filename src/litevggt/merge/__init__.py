@@ -1,15 +1,22 @@
-"""Geometry-aware cached token merging (LiteVGGT): configuration, GA map and merge plans.
+"""Geometry-aware cached token merging (LiteVGGT): the method, apart from any model.
 
-Pure functions over plan objects; the wiring into the aggregator lives elsewhere.
+- :mod:`~litevggt.merge.config`: :class:`MergeConfig` (the paper's defaults) and the method table;
+- :mod:`~litevggt.merge.ga`: the GA map (Sobel gradient + pooled token variance);
+- :mod:`~litevggt.merge.plan`: partition, matching, merge/unmerge over a :class:`MergePlan`, and
+  :class:`ForwardPlans`, the one pipeline that builds and caches the plans of a forward;
+- :mod:`~litevggt.merge.attention`: global attention over merged tokens;
+- :mod:`~litevggt.merge.patch`: the adapter (``patch`` / ``unpatch``) for VGGT-structured models.
 """
 
-from .config import MergeConfig
+from .config import METHODS, MergeConfig, MethodSpec
 from .ga import gradient_map, ga_map, make_projection, normalize_per_frame, variance_map
 from .plan import (
     MATCH_SCORE_BUDGET,
+    ForwardPlans,
+    ForwardStats,
     MergePlan,
-    MergeStats,
     Partition,
+    PlanStats,
     TokenRole,
     attention_bias,
     build_partition,
@@ -20,10 +27,11 @@ from .plan import (
     merge,
     unmerge,
 )
+from .attention import merged_attention
 
 __all__ = [
-    "MATCH_SCORE_BUDGET", "MergeConfig", "MergePlan", "MergeStats", "Partition", "TokenRole",
-    "attention_bias", "build_partition", "build_plan", "count_kept", "ga_map", "gradient_map",
-    "make_projection", "match", "match_chunk_size", "merge", "normalize_per_frame", "unmerge",
-    "variance_map",
+    "MATCH_SCORE_BUDGET", "METHODS", "MergeConfig", "MethodSpec", "MergePlan", "PlanStats", "Partition", "TokenRole",
+    "ForwardPlans", "ForwardStats", "attention_bias", "build_partition", "build_plan", "count_kept", "ga_map",
+    "gradient_map", "make_projection", "match", "match_chunk_size", "merge", "merged_attention",
+    "normalize_per_frame", "unmerge", "variance_map",
 ]

@@ -14,7 +14,27 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
-METHODS = ("ga", "naive", "none")
+@dataclass(frozen=True)
+class MethodSpec:
+    """What a merge method does: the one table that tells the methods apart (read by the plan code,
+    the adapter and the cost model through ``MergeConfig.spec``)."""
+
+    merges: bool  # any layer attends over merged tokens
+    uses_scores: bool  # the partition needs the GA map
+    protects: bool  # protect_ratio applies (the top-k GA tokens are kept as themselves)
+    anchor_key: str | None  # how a cell's destination is chosen: "score" (lowest GA) | "random"
+    redraw_partition: bool  # a new partition at every plan (random anchors), not once per forward
+    draws: bool  # needs a random generator
+
+
+METHODS: dict[str, MethodSpec] = {
+    "ga": MethodSpec(merges=True, uses_scores=True, protects=True, anchor_key="score", redraw_partition=False,
+                     draws=False),
+    "naive": MethodSpec(merges=True, uses_scores=False, protects=False, anchor_key="random", redraw_partition=True,
+                        draws=True),
+    "none": MethodSpec(merges=False, uses_scores=False, protects=False, anchor_key=None, redraw_partition=False,
+                       draws=False),
+}
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -91,7 +111,7 @@ class MergeConfig:
 
     def __post_init__(self) -> None:
         _check(self.method in METHODS,
-               f"MergeConfig.method must be one of {METHODS}; got {self.method!r}")
+               f"MergeConfig.method must be one of {tuple(METHODS)}; got {self.method!r}")
         for name in ("grad_weight", "var_weight"):
             v = getattr(self, name)
             _check(_is_real(v) and v >= 0, f"MergeConfig.{name} must be a finite number >= 0; got {v!r}")
@@ -138,19 +158,29 @@ class MergeConfig:
 
     # ------------------------------------------------------------------ derived
     @property
+    def spec(self) -> MethodSpec:
+        """What the method does (see :data:`METHODS`)."""
+        return METHODS[self.method]
+
+    @property
     def enabled(self) -> bool:
         """Whether any layer merges."""
-        return self.method != "none"
+        return self.spec.merges
 
     @property
     def uses_scores(self) -> bool:
         """Whether the partition needs a GA map (method ``"ga"``)."""
-        return self.method == "ga"
+        return self.spec.uses_scores
+
+    @property
+    def needs_generator(self) -> bool:
+        """Whether building a plan draws random numbers (naive anchors, random matching)."""
+        return self.spec.draws or self.matching == "random"
 
     @property
     def effective_protect_ratio(self) -> float:
         """The protection actually applied: ``protect_ratio`` for ``"ga"``, 0 otherwise."""
-        return float(self.protect_ratio) if self.method == "ga" else 0.0
+        return float(self.protect_ratio) if self.spec.protects else 0.0
 
     def num_protected(self, num_patches: int) -> int:
         """Protected patch tokens per frame: ``floor(protect_ratio * num_patches)``.

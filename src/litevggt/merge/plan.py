@@ -35,7 +35,8 @@ increasing position order; items are padded to the largest K (a fully protected 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from enum import IntEnum
 
 import torch
@@ -118,7 +119,7 @@ class Partition:
 
 
 @dataclass(frozen=True)
-class MergeStats:
+class PlanStats:
     """Plain-number summary of a plan (computing it synchronises with the device)."""
 
     kept_tokens: tuple[int, ...]  # per batch item
@@ -188,7 +189,7 @@ class MergePlan:
         """[B, N] long: the position whose slot each position maps to (itself for kept tokens)."""
         return self.partition.kept_idx.gather(1, self.assign)
 
-    def stats(self) -> MergeStats:
+    def stats(self) -> PlanStats:
         """Kept tokens, cluster sizes and where sources go (synchronises with the device)."""
         part = self.partition
         is_src = part.role == TokenRole.SOURCE  # [B, N]
@@ -200,7 +201,7 @@ class MergePlan:
         to_first = int((is_src & (dst_frame == 0)).sum())
         kept = tuple(int(k) for k in part.kept_len.tolist())
         N = self.num_tokens
-        return MergeStats(
+        return PlanStats(
             kept_tokens=kept, total_tokens=N, kept_fraction=sum(kept) / (len(kept) * N),
             num_sources=n_src, num_absorbers=n_abs,
             mean_sources_per_absorber=n_src / max(n_abs, 1),
@@ -280,6 +281,22 @@ def _anchors(key: torch.Tensor, eligible: torch.Tensor, stride: tuple[int, int])
     return _uncells(onehot, stride)[:, :Hp, :Wp]  # [F, Hp, Wp]
 
 
+def _score_key(scores, cfg, generator, shape, device) -> torch.Tensor:
+    """GA: a cell's destination is its lowest-score unprotected token."""
+    assert scores is not None
+    fmax = torch.finfo(scores.dtype).max
+    return scores.reshape(shape).clamp(-fmax, fmax)  # [B*S, Hp, Wp], inf -> finite
+
+
+def _random_key(scores, cfg, generator, shape, device) -> torch.Tensor:
+    """Naive: a uniformly random token of the cell."""
+    gen = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
+    return torch.rand(shape, generator=gen, device=gen.device).to(device)  # [B*S, Hp, Wp]
+
+
+_ANCHOR_KEYS = {"score": _score_key, "random": _random_key}  # MethodSpec.anchor_key -> key of the cell minimum
+
+
 def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeConfig,
                     generator: torch.Generator | None = None, *,
                     shape: tuple[int, int, int, int] | None = None,
@@ -335,13 +352,7 @@ def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeCon
         protected.scatter_(1, top, True)
 
     # Anchors: the lowest key among a cell's unprotected tokens.
-    if cfg.method == "ga":
-        assert scores is not None
-        fmax = torch.finfo(scores.dtype).max
-        key = scores.reshape(BS, Hp, Wp).clamp(-fmax, fmax)  # [B*S, Hp, Wp], inf -> finite
-    else:  # naive: uniform over the cell's tokens
-        gen = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
-        key = torch.rand(BS, Hp, Wp, generator=gen, device=gen.device).to(device)  # [B*S, Hp, Wp]
+    key = _ANCHOR_KEYS[cfg.spec.anchor_key](scores, cfg, generator, (BS, Hp, Wp), device)  # [B*S, Hp, Wp]
     eligible = ~protected.view(BS, Hp, Wp)  # [B*S, Hp, Wp]
     anchor = _anchors(key, eligible, cfg.anchor_stride).reshape(B, S, HW)  # [B, S, Hp*Wp]
     protected = protected.view(B, S, HW)  # [B, S, Hp*Wp]
@@ -533,40 +544,154 @@ def attention_bias(plan: MergePlan, dtype: torch.dtype, size_weighted: bool = Tr
     return bias.to(dtype).view(B, 1, 1, K)  # [B, 1, 1, K]
 
 
-# ---------------------------------------------------------------------------------- one call
+# ---------------------------------------------------------------------------------- the pipeline
+@dataclass
+class ForwardStats:
+    """What merging did in one forward pass (``last_merge_stats``; for benchmarks and notebooks)."""
+
+    total_tokens: int = 0  # S*P per scene
+    tokens_per_layer: dict[int, int] = field(default_factory=dict)  # global layer -> slots entering attention
+    plan_layers: list[int] = field(default_factory=list)  # layers that built a plan
+    plan_time_s: float = 0.0  # host wall time of GA map + partition + matching (on CUDA: up to the
+    # plan's own host synchronisations, so asynchronous kernels may be undercounted)
+    plans: dict[int, "MergePlan"] = field(default_factory=dict, repr=False)  # plan layer -> its plan
+
+    @property
+    def plan_computations(self) -> int:
+        return len(self.plan_layers)
+
+    @property
+    def plan_stats(self) -> dict[int, dict[str, object]]:
+        """Per plan layer, :meth:`MergePlan.stats` (computed on access: it synchronises with the device)."""
+        return {layer: plan.stats().as_dict() for layer, plan in self.plans.items()}
+
+    def kept_fraction(self, layer: int) -> float:
+        return self.tokens_per_layer.get(layer, self.total_tokens) / max(1, self.total_tokens)
+
+    def to_dict(self) -> dict[str, object]:
+        return {"total_tokens": self.total_tokens, "tokens_per_layer": dict(self.tokens_per_layer),
+                "plan_layers": list(self.plan_layers), "plan_computations": self.plan_computations,
+                "plan_time_s": self.plan_time_s, "plan_stats": self.plan_stats}
+
+
+class ForwardPlans:
+    """The merge plans of one forward pass: the only place plans are built (the adapter and
+    :func:`build_plan` both use it).
+
+    GA map -> partition -> matching. The GA map is computed once per forward, at the first plan (the
+    Sobel part from the images, the variance part from that layer's normalised patch tokens); the
+    partition is fixed for the forward unless the method redraws it per plan (naive); matching runs
+    at every plan layer (``cfg.recompute_at``); layers in between reuse the latest plan. Plans are
+    memoised per layer, so a block recomputed in backward (activation checkpointing) gets the very
+    plan of its forward. Plans are built without autograd: they are indices and counts.
+
+    Args:
+        cfg: the merge configuration.
+        images: [B, S, 3, H, W] in [0, 1], the aggregator's input.
+        patch_size: pixels per patch side.
+        num_special: special tokens per frame (camera + registers).
+        proj: the variance projection ([C, d] tensor), a generator for it, or None (seeded from cfg).
+        generator: naive's / random matching's generator (CPU); None = seeded from ``cfg.seed``
+            when the method draws, and never built otherwise.
+    """
+
+    def __init__(self, cfg: MergeConfig, images: torch.Tensor, patch_size: int, num_special: int,
+                 proj: torch.Tensor | torch.Generator | None = None,
+                 generator: torch.Generator | None = None) -> None:
+        if images.dim() != 5:
+            raise ValueError(f"images must be [B, S, 3, H, W]; got {tuple(images.shape)}")
+        B, S, _, H, W = images.shape
+        self.cfg = cfg
+        self.images = images
+        self.patch_size = patch_size
+        self.num_special = num_special
+        self.grid = (H // patch_size, W // patch_size)
+        self.B, self.S = B, S
+        self.proj = proj
+        self.generator = generator
+        if self.generator is None and cfg.needs_generator:
+            self.generator = torch.Generator(device="cpu").manual_seed(cfg.seed)
+        self.scores: torch.Tensor | None = None
+        self.partition: Partition | None = None
+        self.current: MergePlan | None = None
+        self.stats = ForwardStats(total_tokens=S * (num_special + self.grid[0] * self.grid[1]))
+        self._slots: dict[int, int] = {}
+
+    def _check_metric(self, metric: torch.Tensor) -> None:
+        P = self.num_special + self.grid[0] * self.grid[1]
+        if metric.dim() != 3 or metric.shape[0] != self.B or metric.shape[1] != self.S * P:
+            raise ValueError(f"x {tuple(metric.shape)} does not match images {tuple(self.images.shape)}: expected "
+                             f"[B={self.B}, S*P={self.S}*{P}, C] with P = {self.num_special} + "
+                             f"{self.grid[0]}*{self.grid[1]}")
+
+    def plan_for(self, layer: int, metric: torch.Tensor) -> MergePlan | None:
+        """The plan for global layer `layer` (built, reused or recalled), or None if it does not merge.
+
+        Args:
+            metric: [B, N, C] the block's normalised input; the GA variance map and the cosine
+                matching read it.
+        """
+        cfg = self.cfg
+        if not cfg.merges_at(layer):
+            return None
+        if layer in self.stats.tokens_per_layer:  # recomputation in backward: the same plan
+            return self._recall(layer)
+        if self.current is None or cfg.recompute_at(layer):
+            self._check_metric(metric)
+            with torch.no_grad():
+                self.current = self._build(metric)
+            self.stats.plan_layers.append(layer)
+            self.stats.plans[layer] = self.current
+        self._slots[layer] = self.stats.plan_layers[-1]
+        self.stats.tokens_per_layer[layer] = self.current.num_slots  # K: known on the host, no sync
+        return self.current
+
+    def _recall(self, layer: int) -> MergePlan:
+        return self.stats.plans[self._slots[layer]]
+
+    def _build(self, metric: torch.Tensor) -> MergePlan:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        B, N, C = metric.shape
+        Hp, Wp = self.grid
+        if cfg.uses_scores and self.scores is None:  # once per forward
+            patch = metric.view(B, self.S, -1, C)[:, :, self.num_special:]  # [B, S, Hp*Wp, C]
+            self.scores = ga_map(self.images, patch, cfg, self.proj, patch_size=self.patch_size)  # [B, S, Hp, Wp]
+        if self.partition is None or cfg.spec.redraw_partition:
+            self.partition = build_partition(self.scores, self.num_special, cfg, self.generator,
+                                             shape=(B, self.S, Hp, Wp), device=metric.device)
+        plan = match(self.partition, metric, cfg, self.generator)
+        self.stats.plan_time_s += time.perf_counter() - t0
+        return plan
+
+
 def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_size: int,
                cfg: MergeConfig, *, metric: torch.Tensor | None = None,
                proj: torch.Tensor | torch.Generator | None = None,
                generator: torch.Generator | None = None) -> MergePlan:
-    """GA map (method ga) -> partition -> matching, from one layer's global-attention input.
+    """One plan from one layer's global-attention input: :class:`ForwardPlans` at its first plan layer.
 
     Args:
         x: [B, N, C] tokens, ``N = S * (T + Hp*Wp)``; their patch tokens feed the variance map.
         images: [B, S, 3, H, W] in [0, 1]; the patch grid is ``(H // patch_size, W // patch_size)``.
         num_special: T.
         patch_size: pixels per patch side.
-        cfg: merge configuration.
+        cfg: merge configuration (not ``"none"``).
         metric: [B, N, C'] features for the cosine matching; None = ``x``.
         proj: variance projection (see `ga_map`).
         generator: naive's anchor generator (see `build_partition`).
-
-    Returns:
-        A `MergePlan`.
     """
     if x.dim() != 3:
         raise ValueError(f"x must be [B, N, C]; got {tuple(x.shape)}")
-    if images.dim() != 5:
-        raise ValueError(f"images must be [B, S, 3, H, W]; got {tuple(images.shape)}")
-    B, N, C = x.shape
-    S, H, W = images.shape[1], images.shape[3], images.shape[4]
-    Hp, Wp = H // patch_size, W // patch_size
-    P = num_special + Hp * Wp
-    if images.shape[0] != B or N != S * P:
-        raise ValueError(f"x {tuple(x.shape)} does not match images {tuple(images.shape)}: expected "
-                         f"[B={images.shape[0]}, S*P={S}*{P}, C] with P = {num_special} + {Hp}*{Wp}")
-    scores = None
-    if cfg.uses_scores:
-        patch = x.view(B, S, P, C)[:, :, num_special:]  # [B, S, Hp*Wp, C]
-        scores = ga_map(images, patch, cfg, proj, patch_size=patch_size)  # [B, S, Hp, Wp]
-    part = build_partition(scores, num_special, cfg, generator, shape=(B, S, Hp, Wp), device=x.device)
-    return match(part, x if metric is None else metric, cfg)
+    if not cfg.enabled:
+        raise ValueError("MergeConfig.method 'none' builds no plan; got method='none'")
+    plans = ForwardPlans(cfg, images, patch_size, num_special, proj=proj, generator=generator)
+    plans._check_metric(x)
+    if metric is not None and (metric.dim() != 3 or metric.shape[:2] != x.shape[:2]):
+        raise ValueError(f"metric must be [B, N, C'] like x {tuple(x.shape[:2])}; got {tuple(metric.shape)}")
+    with torch.no_grad():
+        if cfg.uses_scores:
+            B, N, C = x.shape
+            plans.scores = ga_map(images, x.view(B, plans.S, -1, C)[:, :, num_special:], cfg, proj,
+                                  patch_size=patch_size)
+        return plans._build(x if metric is None else metric)

@@ -69,7 +69,9 @@ class VGGT(nn.Module):
             query_points: [N, 2] or [B, N, 2] pixel (x, y) in frame 0, for the track head.
             keep_all_layers: keep all aggregator outputs (upstream's memory use) for this call.
 
-        In eval mode this runs under ``torch.inference_mode()``; call ``model.train()`` for gradients.
+        The caller decides the grad mode (as in timm, nanoGPT and upstream): wrap inference in
+        ``with torch.inference_mode():`` (the command line and the evaluation do), or leave
+        autograd on to train or to differentiate through the model.
         """
         images = check_images(images, self.config.patch_size)
         param = next(self.parameters(), None)
@@ -79,9 +81,7 @@ class VGGT(nn.Module):
             if self.track_head is None:
                 raise ValueError("query_points given but the track head is disabled (enable_track=False)")
             query_points = check_query_points(query_points, images.shape[0])
-        mode = contextlib.nullcontext() if self.training else torch.inference_mode()
-        with mode:
-            return self._forward(images, query_points, keep_all_layers)
+        return self._forward(images, query_points, keep_all_layers)
 
     def _forward(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None) -> dict[str, Any]:
         tokens, psi = self.run_aggregator(images, keep_all_layers=keep_all_layers)
@@ -111,27 +111,25 @@ class VGGT(nn.Module):
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def from_pretrained(cls, source: str | os.PathLike | Mapping[str, Tensor], config: VGGTConfig | None = None,
+    def from_pretrained(cls, source: str | os.PathLike | Mapping[str, Tensor], config: VGGTConfig | str | None = None,
                         strict: bool = True, map_location: str | torch.device = "cpu",
-                        device: str | torch.device | None = None, fp8: str | None = None, **kwargs: Any) -> "VGGT":
-        """Build a model and load weights strictly.
+                        device: str | torch.device | None = None, fp8: str | None = "off") -> "VGGT":
+        """Build a model and load weights strictly (a thin call into :func:`litevggt.load`).
 
         Args:
             source: a ``.pt``/``.pth`` file (loaded with ``weights_only=True``), a ``.safetensors`` file,
-                a state dict, or a Hugging Face repo id such as ``facebook/VGGT-1B`` (needs
-                ``pip install 'litevggt[hub]'`` and network access, or a populated HF cache).
-            config: architecture; VGGT-1B by default.
+                a hub-style folder, a state dict, or a Hugging Face repo id such as ``facebook/VGGT-1B``
+                (needs ``pip install 'litevggt[hub]'`` and network access, or a populated HF cache).
+            config: architecture (a VGGTConfig or a preset name); VGGT-1B by default.
             strict: refuse missing or unexpected keys (the default). With ``strict=False`` the
                 incompatible keys are logged by name, never ignored silently.
             device: move the model there after loading.
-            fp8: ``"auto" | "te" | "torch" | "emulate" | "off"`` (see :mod:`litevggt.quant`);
-                None means ``"auto"`` on CUDA and ``"off"`` elsewhere.
+            fp8: ``"off"`` (default) or an FP8 backend (see :mod:`litevggt.quant`); never on implicitly.
         """
-        from ..checkpoint import load_into
+        from ..builder import load
 
-        model = cls(config, **kwargs)
-        load_into(model, source, strict=strict, map_location=map_location)
-        return finalize(model, device, fp8)
+        return load(source, merge=None, config=config, strict=strict, map_location=map_location, device=device,
+                    fp8=fp8)
 
 
 def build_heads(cfg: VGGTConfig, only: str | None = None) -> dict[str, nn.Module | None]:
@@ -162,19 +160,6 @@ def build_heads(cfg: VGGTConfig, only: str | None = None) -> dict[str, nn.Module
             raise ValueError(f"unknown head {only!r}; expected one of {sorted(makers)}")
         return {only: makers[only][1]()}
     return {name: make() if enabled else None for name, (enabled, make) in makers.items()}
-
-
-def finalize(model: nn.Module, device: str | torch.device | None, fp8: str | None) -> nn.Module:
-    """Move to `device` and apply the FP8 switch (None: "auto" on CUDA, "off" elsewhere)."""
-    if device is not None:
-        model = model.to(device)
-    dev = next(model.parameters()).device
-    if fp8 is None:
-        fp8 = "auto" if dev.type == "cuda" else "off"
-    if fp8 != "off":
-        from ..quant import apply_fp8
-        apply_fp8(model, fp8)
-    return model
 
 
 def _as_float(tokens: list[Tensor | None]) -> list[Tensor | None]:

@@ -1,0 +1,219 @@
+"""The adapter: token merging wired into any VGGT-structured aggregator, in place (ToMe/tomesd style).
+
+``patch(model, merge)`` swaps the ``__class__`` of every aggregator found *by structure* (no upstream
+import: ``global_blocks`` of pre-norm blocks with ``attn.qkv/q_norm/k_norm/rope/proj`` and a
+``patch_start_idx``) and of its global blocks for memoised subclasses that remember their parent;
+``unpatch`` restores the original classes; patching adds no parameters or buffers, so state dicts
+are unchanged. :class:`litevggt.LiteVGGT` is our VGGT patched at construction.
+
+The plans of a forward live in a :class:`~litevggt.merge.plan.ForwardPlans` that the aggregator's
+forward makes and hands to its blocks for that call only; after it, ``last_merge_stats`` reports
+what merging did.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any, Iterator
+
+import torch
+from torch import Tensor, nn
+
+from .attention import merged_attention
+from .config import MergeConfig
+from .plan import ForwardPlans
+
+_CTX_ATTR = "_litevggt_ctx"
+_LAYER_ATTR = "_litevggt_layer"
+_MERGE_ATTR = "_litevggt_merge"
+_RECOMPUTE_ATTR = "_litevggt_recompute"
+
+
+def _remember_context(block: nn.Module, x: Tensor, ctx: "ForwardPlans") -> None:
+    """Map the block's input tensor (weakly: nothing is kept alive) to the forward's context."""
+    from torch.utils.weak import WeakTensorKeyDictionary
+
+    table = block.__dict__.get(_RECOMPUTE_ATTR)
+    if table is None:
+        table = WeakTensorKeyDictionary()
+        block.__dict__[_RECOMPUTE_ATTR] = table
+    table[x] = ctx
+
+
+def _recompute_context(block: nn.Module, x: Tensor) -> "ForwardPlans | None":
+    table = block.__dict__.get(_RECOMPUTE_ATTR)
+    return None if table is None else table.get(x)
+
+
+class MergingBlockMixin:
+    """A global block whose attention runs over merged tokens.
+
+    Modifications (and nothing else): when the current forward's plans cover this block's layer, q,
+    k and v (after the q/k norms and RoPE) are mean-merged into the plan's slots, attention and the
+    output projection run on the merged sequence, and the result is copied back to every source
+    position (unmerge) before LayerScale and the residual; the MLP sees all tokens. The plan is
+    built from this block's normalised input (``norm1(x)``) at plan layers and reused in between.
+    Without plans (outside a merged aggregator forward, or where the layer does not merge) it is the
+    parent block, unchanged.
+    """
+
+    def forward(self, x: Tensor, pos: Tensor | None = None, *args: Any, **kwargs: Any) -> Tensor:
+        ctx: ForwardPlans | None = getattr(self, _CTX_ATTR, None)
+        layer = getattr(self, _LAYER_ATTR, 0)
+        if ctx is None:
+            # Activation checkpointing (torch.utils.checkpoint, non-reentrant: upstream's aggregator and
+            # ours) calls the block again in backward, after the aggregator's forward has dropped the
+            # context: the input tensor it passes is the one of the forward, which finds its context.
+            ctx = _recompute_context(self, x)
+        elif torch.is_grad_enabled():
+            _remember_context(self, x, ctx)
+        if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
+            return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
+        y = self.norm1(x)  # [B, N, C]
+        plan = ctx.plan_for(layer, y)
+        x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+_RECOMPUTE_ATTR = "_litevggt_recompute"
+
+
+def _remember_context(block: nn.Module, x: Tensor, ctx: "ForwardPlans") -> None:
+    """Map the block's input tensor (weakly: nothing is kept alive) to the forward's context."""
+    from torch.utils.weak import WeakTensorKeyDictionary
+
+    table = block.__dict__.get(_RECOMPUTE_ATTR)
+    if table is None:
+        table = WeakTensorKeyDictionary()
+        block.__dict__[_RECOMPUTE_ATTR] = table
+    table[x] = ctx
+
+
+def _recompute_context(block: nn.Module, x: Tensor) -> "ForwardPlans | None":
+    table = block.__dict__.get(_RECOMPUTE_ATTR)
+    return None if table is None else table.get(x)
+
+
+class MergingAggregatorMixin:
+    """An aggregator whose forward hands its global blocks a fresh :class:`ForwardPlans`.
+
+    Modifications: before the parent's forward, each global block gets the plans object for this
+    call (removed afterwards); ``last_merge_stats`` is set to what merging did (None when merging is
+    off). Everything else is the parent's forward.
+    """
+
+    def forward(self, images: Tensor, *args: Any, **kwargs: Any):
+        cfg: MergeConfig | None = getattr(self, _MERGE_ATTR, None)
+        if cfg is None or not cfg.enabled:
+            self.last_merge_stats = None
+            return super().forward(images, *args, **kwargs)  # type: ignore[misc]
+        ctx = ForwardPlans(cfg, images, _patch_size(self), int(self.patch_start_idx))
+        blocks = list(self.global_blocks)
+        for blk in blocks:
+            setattr(blk, _CTX_ATTR, ctx)
+        try:
+            return super().forward(images, *args, **kwargs)  # type: ignore[misc]
+        finally:
+            for blk in blocks:
+                if _CTX_ATTR in blk.__dict__:
+                    delattr(blk, _CTX_ATTR)
+            self.last_merge_stats = ctx.stats
+
+
+def _patch_size(agg: nn.Module) -> int:
+    ps = getattr(agg, "patch_size", None)
+    if isinstance(ps, int):
+        return ps
+    proj = getattr(getattr(getattr(agg, "patch_embed", None), "patch_embed", None), "proj", None)
+    if isinstance(proj, nn.Conv2d):
+        return int(proj.kernel_size[0])
+    raise ValueError("cannot tell the patch size of this aggregator (no int `patch_size` and no patch_embed.patch_embed.proj)")
+
+
+_SUBCLASSES: dict[tuple[type, type], type] = {}
+
+
+def _merging_class(mixin: type, base: type) -> type:
+    """The (memoised) subclass of `base` with `mixin`; remembers its parent in ``_litevggt_parent``."""
+    if getattr(base, "_litevggt_parent", None) is not None:
+        return base
+    key = (mixin, base)
+    if key not in _SUBCLASSES:
+        _SUBCLASSES[key] = type(f"Merging{base.__name__}", (mixin, base), {"_litevggt_parent": base})
+    return _SUBCLASSES[key]
+
+
+def _is_aggregator(m: nn.Module) -> bool:
+    blocks = getattr(m, "global_blocks", None)
+    if not isinstance(blocks, nn.ModuleList) or len(blocks) == 0 or not hasattr(m, "patch_start_idx"):
+        return False
+    b = blocks[0]
+    attn = getattr(b, "attn", None)
+    return all(hasattr(b, n) for n in ("norm1", "ls1", "norm2", "mlp", "ls2")) and attn is not None and \
+        all(hasattr(attn, n) for n in ("qkv", "q_norm", "k_norm", "proj", "num_heads", "head_dim"))
+
+
+def _find_aggregators(model: nn.Module) -> list[nn.Module]:
+    found = [m for m in model.modules() if _is_aggregator(m)]
+    if not found:
+        raise ValueError(f"{type(model).__name__} contains no module with the VGGT aggregator's structure "
+                         "(global_blocks of blocks with norm1/attn(qkv, q_norm, k_norm, proj)/ls1/norm2/mlp/ls2, "
+                         "and patch_start_idx)")
+    return found
+
+
+def patch(model: nn.Module, merge: MergeConfig | None = None) -> nn.Module:
+    """Enable token merging in place on any VGGT-structured model (idempotent; adds no parameters).
+
+    Args:
+        model: a VGGT, an aggregator, or any module containing one (upstream's classes included).
+        merge: the merge configuration (the paper's method by default). Patching again replaces it.
+    """
+    merge = MergeConfig() if merge is None else merge
+    if not isinstance(merge, MergeConfig):
+        raise TypeError(f"merge must be a MergeConfig; got {type(merge).__name__}")
+    for agg in _find_aggregators(model):
+        agg.__class__ = _merging_class(MergingAggregatorMixin, type(agg))
+        setattr(agg, _MERGE_ATTR, merge)
+        for i, blk in enumerate(agg.global_blocks):
+            blk.__class__ = _merging_class(MergingBlockMixin, type(blk))
+            setattr(blk, _LAYER_ATTR, i)
+    return model
+
+
+def unpatch(model: nn.Module) -> nn.Module:
+    """Undo :func:`patch` in place: original classes back, merge attributes removed."""
+    for m in model.modules():
+        parent = getattr(type(m), "_litevggt_parent", None)
+        if parent is not None:
+            m.__class__ = parent
+        for attr in (_MERGE_ATTR, _LAYER_ATTR, _CTX_ATTR, _RECOMPUTE_ATTR, "last_merge_stats"):
+            if attr in m.__dict__:
+                delattr(m, attr)
+    return model
+
+
+def is_patched(model: nn.Module) -> bool:
+    return any(getattr(type(m), "_litevggt_parent", None) is not None for m in model.modules())
+
+
+@contextlib.contextmanager
+def merging_disabled(model: nn.Module) -> Iterator[nn.Module]:
+    """Temporarily run a patched model without merging (vanilla global attention)."""
+    saved = [(m, m.__dict__[_MERGE_ATTR]) for m in model.modules() if _MERGE_ATTR in m.__dict__]
+    try:
+        for m, _ in saved:
+            setattr(m, _MERGE_ATTR, None)
+        yield model
+    finally:
+        for m, cfg in saved:
+            setattr(m, _MERGE_ATTR, cfg)
+
+
+def set_merge_config(model: nn.Module, merge: MergeConfig) -> None:
+    """Change the merge configuration of a patched model."""
+    aggs = [m for m in model.modules() if _MERGE_ATTR in m.__dict__]
+    if not aggs:
+        raise ValueError("model is not patched; call litevggt.patch(model, merge) first")
+    for m in aggs:
+        setattr(m, _MERGE_ATTR, merge)

@@ -1,0 +1,194 @@
+"""The paper's core mechanism, pinned: every global layer merges with the plan it should, and a merged
+block equals a brute-force reference written with per-slot loops over the plan.
+
+- plans are built exactly at the configured layers, from that block's *normalised input*, and reused
+  (the same object) by the layers in between;
+- every merging layer's output equals the reference computed with its plan (so a layer that ran full
+  attention instead, or a plan built from anything but ``norm1(x)``, fails);
+- the same for the head-major branch used with a foreign RoPE module (patching upstream's classes),
+  for ``set_merge_config``, and for B > 1.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+import litevggt
+from litevggt import LiteVGGT, MergeConfig, VGGT, VGGTConfig
+from litevggt.layers import RotaryEmbedding2D
+from litevggt.merge import match
+from litevggt.testing import randomize_weights
+
+DEPTH = 4
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    cfg = VGGTConfig.tiny(enable_track=False, enable_point=False, depth=DEPTH, intermediate_layer_idx=(0, 1, 2, 3))
+    return randomize_weights(VGGT(cfg), seed).eval()
+
+
+def _images(B=1, S=3, H=56, W=42, seed=0):
+    return torch.rand(B, S, 3, H, W, generator=torch.Generator().manual_seed(seed))
+
+
+def reference_block(blk: nn.Module, x: torch.Tensor, pos: torch.Tensor | None, plan) -> torch.Tensor:
+    """One merged global block, written out with loops over batch items and slots.
+
+    Slot k of item b holds the positions n with ``plan.assign[b, n] == k``; its q, k, v are the means
+    of theirs (after the q/k norms and RoPE); attention runs over the slots with at least one member;
+    every position gets its slot's output; then LayerScale, residual and the MLP on all tokens.
+    """
+    attn = blk.attn
+    B, N, C = x.shape
+    h = attn.num_heads
+    d = C // h
+    y = blk.norm1(x)
+    qkv = attn.qkv(y).view(B, N, 3, h, d)
+    q, k, v = attn.q_norm(qkv[:, :, 0]), attn.k_norm(qkv[:, :, 1]), qkv[:, :, 2]  # [B, N, h, d]
+    if attn.rope is not None and pos is not None:
+        q = attn.rope(q.transpose(1, 2), pos).transpose(1, 2)
+        k = attn.rope(k.transpose(1, 2), pos).transpose(1, 2)
+    out = torch.empty(B, N, C)
+    for b in range(B):
+        assign = plan.assign[b].tolist()
+        slots = sorted(set(assign))
+        members = {s: [n for n in range(N) if assign[n] == s] for s in slots}
+        qm = torch.stack([q[b, members[s]].mean(0) for s in slots])  # [K, h, d]
+        km = torch.stack([k[b, members[s]].mean(0) for s in slots])
+        vm = torch.stack([v[b, members[s]].mean(0) for s in slots])
+        heads = []
+        for i in range(h):
+            logits = qm[:, i] @ km[:, i].T / math.sqrt(d)  # [K, K]
+            heads.append(torch.softmax(logits, dim=-1) @ vm[:, i])  # [K, d]
+        o = attn.proj(torch.cat(heads, dim=-1))  # [K, C]
+        row = {s: j for j, s in enumerate(slots)}
+        for n in range(N):
+            out[b, n] = o[row[assign[n]]]
+    x = x + blk.ls1(out)
+    return x + blk.ls2(blk.mlp(blk.norm2(x)))
+
+
+def _capture(model):
+    """Record every global block's input (and positions) and output during a forward."""
+    seen = {}
+    hooks = []
+    for i, blk in enumerate(model.aggregator.global_blocks):
+        def pre(mod, args, i=i):
+            seen.setdefault(i, {})["x"] = args[0].detach().clone()
+            seen[i]["pos"] = args[1]
+
+        def post(mod, args, out, i=i):
+            seen[i]["out"] = out.detach().clone()
+        hooks += [blk.register_forward_pre_hook(pre), blk.register_forward_hook(post)]
+    return seen, hooks
+
+
+def _check_layers(model, images, merge: MergeConfig):
+    seen, hooks = _capture(model)
+    try:
+        with torch.no_grad():
+            model(images)
+    finally:
+        for hk in hooks:
+            hk.remove()
+    stats = model.aggregator.last_merge_stats
+    plans = stats.plans
+    expected_plan_layers = [L for L in range(DEPTH) if merge.recompute_at(L)]
+    assert stats.plan_layers == expected_plan_layers
+    assert sorted(stats.tokens_per_layer) == [L for L in range(DEPTH) if merge.merges_at(L)]
+    for L in range(DEPTH):
+        blk = model.aggregator.global_blocks[L]
+        x, pos, got = seen[L]["x"], seen[L]["pos"], seen[L]["out"]
+        owner = merge.plan_layer(L)
+        with torch.no_grad():
+            if owner is None:
+                torch.testing.assert_close(got, type(blk)._litevggt_parent.forward(blk, x, pos), rtol=1e-5, atol=1e-6)
+                continue
+            plan = plans[owner]
+            assert stats.tokens_per_layer[L] == plan.num_slots
+            if L == owner:  # built here, from this block's normalised input (the partition is per forward)
+                rebuilt = match(plan.partition, blk.norm1(x), merge)
+                assert torch.equal(rebuilt.assign, plan.assign)
+            ref = reference_block(blk, x, pos, plan)
+        torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5, msg=f"global layer {L}")
+        if plan.num_slots < x.shape[1]:  # merging changed this layer: full attention would differ
+            full = type(blk)._litevggt_parent.forward(blk, x, pos)
+            assert (full - got).abs().max() > 1e-4, f"layer {L} equals full attention"
+    return stats
+
+
+@pytest.mark.parametrize("merge", [
+    MergeConfig(recompute_layers=(0, 2)),                       # cache: plans at 0 and 2, reused at 1 and 3
+    MergeConfig(recompute_layers=None),                         # a plan at every layer
+    MergeConfig(start_layer=1, recompute_layers=(1,)),          # layer 0 unmerged, one plan for 1..3
+    MergeConfig.naive(recompute_layers=(0, 2)),                 # naive: partition redrawn per plan
+], ids=["cache", "every_layer", "start_layer", "naive"])
+@pytest.mark.parametrize("B", [1, 2])
+def test_every_global_layer_merges_with_its_plan(merge, B):
+    model = LiteVGGT.from_vggt(_model(), merge=merge)
+    stats = _check_layers(model, _images(B=B), merge)
+    if merge.recompute_layers == (0, 2):
+        assert stats.plans[0] is not stats.plans[2]
+
+
+def test_reused_layers_get_the_same_plan_object():
+    merge = MergeConfig(recompute_layers=(0, 2))
+    model = LiteVGGT.from_vggt(_model(), merge=merge)
+    used = {}
+    for i, blk in enumerate(model.aggregator.global_blocks):
+        orig = blk.forward
+
+        def wrapped(x, pos=None, *a, _orig=orig, _i=i, _blk=blk, **k):
+            ctx = getattr(_blk, "_litevggt_ctx")
+            out = _orig(x, pos, *a, **k)
+            used[_i] = ctx.current
+            return out
+        blk.forward = wrapped
+    with torch.no_grad():
+        model(_images())
+    assert used[0] is used[1] and used[2] is used[3] and used[0] is not used[2]
+
+
+class ForeignRope(nn.Module):
+    """A RoPE module of another library (head-major, as upstream's): not our class."""
+
+    def __init__(self, inner: RotaryEmbedding2D):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x, pos):
+        return self.inner(x, pos)
+
+
+def test_foreign_rope_branch_matches_the_reference():
+    base = _model()
+    rope = ForeignRope(base.aggregator.rope)
+    for blk in list(base.aggregator.frame_blocks) + list(base.aggregator.global_blocks):
+        blk.attn.rope = rope
+    merge = MergeConfig(recompute_layers=(0, 2))
+    litevggt.patch(base, merge)
+    _check_layers(base, _images(), merge)
+
+
+def test_set_merge_config_switches_the_mechanism():
+    base = _model()
+    x = _images()
+    with torch.no_grad():
+        vanilla = base(x)["depth"]
+    litevggt.patch(base, MergeConfig(recompute_layers=(0, 2)))
+    with torch.no_grad():
+        merged = base(x)["depth"]
+    litevggt.set_merge_config(base, MergeConfig.none())
+    with torch.no_grad():
+        assert torch.equal(base(x)["depth"], vanilla)
+    every = MergeConfig(recompute_layers=None)
+    litevggt.set_merge_config(base, every)
+    _check_layers(base, x, every)
+    litevggt.set_merge_config(base, MergeConfig(recompute_layers=(0, 2)))
+    with torch.no_grad():
+        assert torch.equal(base(x)["depth"], merged)
