@@ -29,6 +29,7 @@ from litevggt.testing import randomize_weights
 
 VARIANTS = {
     "ga": MergeConfig(),
+    "ga_anchors_first": MergeConfig(protection="anchors_first"),
     "ga_size_weighted": MergeConfig(size_weighted=True),
     "ga_every_layer": MergeConfig.every_layer(),
     "naive": MergeConfig.naive(),

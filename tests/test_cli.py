@@ -138,7 +138,12 @@ def test_demo_runs_on_bundled_scene(tmp_path, capsys, caplog):
     code, _, err = run(["demo", "--out", str(out), "--frames", "3", "--resolution", str(RES)], capsys)
     assert code == 0, err
     assert "RANDOM weights" in caplog.text and "facebook/VGGT-1B" in caplog.text
-    assert (out / "points.ply").is_file() and (out / "summary.json").is_file()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["input"]["frames"] == 3 and summary["model"]["random_weights"] is True
+    pts, _ = read_ply(out / "points.ply")
+    assert len(pts) == summary["points"]["dense"] > 0 and np.isfinite(pts).all()
+    cams = read_cameras_json(out / "cameras.json")
+    assert np.isfinite(cams["intrinsics"]).all() and len(cams["names"]) == 3
 
 
 def test_memory_estimate_refuses_runs_that_cannot_fit(scene_dir, tmp_path, capsys, monkeypatch):

@@ -53,7 +53,8 @@ def test_merging_changes_outputs_and_reports(tiny_model, seq_images):
     S, P = 6, 5 + 16
     assert stats.total_tokens == S * P
     expected = plan_mod.count_kept(S, 5, (4, 4), lite.merge_config)
-    assert set(stats.tokens_per_layer.values()) == {expected} and expected < S * P
+    # every one of the 4 global layers merges, each with the count of the closed form
+    assert stats.tokens_per_layer == {layer: expected for layer in range(4)} and expected < S * P
     assert stats.plan_layers == [0]  # tiny has 4 global layers; (0, 6, 12, 18) -> only 0
 
 
@@ -197,9 +198,18 @@ def test_merged_model_runs_on_vggt1b_grid_shape():
     expected = plan_mod.count_kept(3, 5, (28, 37), model.merge_config)
     stats = model.last_merge_stats
     kept = stats.tokens_per_layer[0]
-    # the closed form is exact unless a cell is fully protected (random images can have a few)
-    assert kept == stats.total_tokens - stats.plan_stats[0]["num_sources"]
-    assert expected - 10 <= kept <= expected
+    # counted independently of the plan: specials + frame 0 + per other frame the protected tokens
+    # plus one anchor per 2x2 cell of the 28x37 grid (14 x 19 cells, the last column partial)
+    HW, k = 28 * 37, int(0.1 * 28 * 37)
+    assert expected == 3 * 5 + HW + 2 * (k + 14 * 19)
+    plan = stats.plans[0]
+    n_protected = int(plan.partition.protected[:, 1:].sum())
+    assert n_protected == 2 * k
+    # fully protected cells lose their anchor: the exact count is the closed form minus those cells
+    prot = plan.partition.protected[0, 1:].view(2, 28, 37)
+    full_cells = sum(bool(prot[s, r:r + 2, c:c + 2].all()) for s in range(2) for r in range(0, 28, 2)
+                     for c in range(0, 37, 2))
+    assert kept == expected - full_cells
 
 
 def test_random_destination_control_keeps_partition(tiny_model, seq_images):

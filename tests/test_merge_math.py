@@ -480,8 +480,17 @@ def test_merge_unmerge_preserve_dtype_and_device(dtype):
     y = merge(plan, x)
     z = unmerge(plan, y)
     assert y.dtype == z.dtype == dtype and y.device == z.device == x.device
-    ref = merge(plan, x.double())
-    torch.testing.assert_close(y.double(), ref.to(dtype).double())  # float32 accumulation
+    # reference: slot means computed in float64 from the float64 values of x, with explicit loops
+    xd = x.double()
+    ref = torch.zeros(plan.batch_size, plan.num_slots, x.shape[-1], dtype=torch.float64)
+    for b in range(plan.batch_size):
+        for n in range(plan.num_tokens):
+            ref[b, plan.assign[b, n]] += xd[b, n]
+    ref = ref / plan.sizes.clamp_min(1)[..., None].double()
+    tol = {torch.float64: 1e-12, torch.float32: 1e-6, torch.bfloat16: 1e-2}[dtype]  # rounding of the result
+    torch.testing.assert_close(y.double(), ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(z.double(), ref.gather(1, plan.assign[..., None].expand(-1, -1, x.shape[-1])),
+                               rtol=tol, atol=tol)
     bias = attention_bias(plan, dtype)
     assert bias.dtype == dtype and bias.device == x.device
 
@@ -531,3 +540,38 @@ def test_merge_and_unmerge_are_differentiable():
     y = torch.randn(plan.batch_size, plan.num_slots, 3, dtype=torch.float64, requires_grad=True)
     unmerge(plan, y).sum().backward()
     torch.testing.assert_close(y.grad, plan.sizes.double()[..., None].expand_as(y))
+
+
+@pytest.mark.parametrize("grid", [(4, 4), (5, 7), (28, 37), (3, 1)])
+@pytest.mark.parametrize("absorb", [True, False])
+def test_anchors_first_is_constant_size_and_exact(grid, absorb):
+    """protection='anchors_first': every frame keeps k + cells tokens; K and the absorber count are
+    known on the host and equal the counts in the partition, for every batch item, even when the
+    highest scores fill whole cells (which removes anchors under the paper's order)."""
+    Hp, Wp = grid
+    B, S, T = 3, 4, 5
+    cfg = MergeConfig(protection="anchors_first", specials_absorb=absorb, protect_ratio=0.3)
+    g = torch.Generator().manual_seed(Hp * 100 + Wp)
+    scores = torch.rand(B, S, Hp, Wp, generator=g)
+    scores[0, :, :2, :2] += 5.0  # a fully "protectable" cell
+    part = build_partition(scores, T, cfg)
+    assert part.uniform
+    K = count_kept(S, T, grid, cfg)
+    assert part.num_slots == K and part.min_kept == K
+    assert (part.kept_len == K).all()
+    assert (part.is_absorber.sum(1) == part.max_absorbers).all()
+    k = min(cfg.num_protected(Hp * Wp), Hp * Wp - math.ceil(Hp / 2) * math.ceil(Wp / 2))
+    assert (part.protected.sum(-1) == k).all()
+    # the anchors are still the lowest score of their cell
+    anchors = (part.role.view(B, S, -1)[:, 1:, T:] == DST).view(B, S - 1, Hp, Wp)
+    for b in range(B):
+        for s_ in range(S - 1):
+            for r in range(0, Hp, 2):
+                for c in range(0, Wp, 2):
+                    cell = scores[b, s_ + 1, r:r + 2, c:c + 2]
+                    a = anchors[b, s_, r:r + 2, c:c + 2]
+                    assert int(a.sum()) == 1 and cell[a].item() == cell.min().item()
+    plan = match(part, _metric(B, S * (T + Hp * Wp), 8), cfg)
+    x = torch.randn(B, S * (T + Hp * Wp), 8, dtype=torch.float64)
+    assert merge(plan, x).shape == (B, K, 8)
+    assert attention_bias(plan, torch.float32, size_weighted=False) is None  # nothing to mask

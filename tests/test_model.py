@@ -5,7 +5,7 @@ from litevggt import VGGT, VGGTConfig
 from conftest import load_case
 
 
-def test_tiny_forward_shapes_and_speed_budget():
+def test_tiny_forward_shapes_and_finite():
     torch.manual_seed(0)
     model = VGGT(VGGTConfig.tiny()).eval()
     images = torch.rand(2, 3, 3, 28, 42)

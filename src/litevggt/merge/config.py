@@ -88,6 +88,14 @@ class MergeConfig:
         matching: ``"cosine"`` (the method: each source goes to its most cosine-similar absorber)
             or ``"random"`` (a control for fidelity studies: a uniformly random absorber of the
             same scene, drawn with the context's seeded generator).
+        protection: the order of the partition's two rules. ``"protect_first"`` (the paper):
+            protect the top ``protect_ratio`` GA tokens of each frame, then pick each cell's
+            destination among its unprotected tokens (a fully protected cell has none, so items
+            of a batch can keep different counts: padding and a host synchronisation).
+            ``"anchors_first"``: pick every cell's destination first, then protect the top
+            ``protect_ratio`` GA tokens among the others; every frame keeps exactly
+            ``k + cells`` tokens, known on the host (no padding, no sync; CUDA-graph and
+            compile friendly). Measured to give the same fidelity (README, "Constant-size plans").
         frame_window: experiment beyond the paper: a source may only merge into destinations of
             frames within +-window of its own frame, frame 0 always allowed. ``None`` = all frames.
     """
@@ -108,6 +116,7 @@ class MergeConfig:
     match_chunk_size: int | None = None
     frame_window: int | None = None
     matching: str = "cosine"
+    protection: str = "protect_first"
 
     def __post_init__(self) -> None:
         _check(self.method in METHODS,
@@ -153,6 +162,8 @@ class MergeConfig:
                f"MergeConfig.size_weighted_mode must be 'auto', 'mask' or 'channel'; got {self.size_weighted_mode!r}")
         _check(self.matching in ("cosine", "random"),
                f"MergeConfig.matching must be 'cosine' or 'random'; got {self.matching!r}")
+        _check(self.protection in ("protect_first", "anchors_first"),
+               f"MergeConfig.protection must be 'protect_first' or 'anchors_first'; got {self.protection!r}")
         _check(self.frame_window is None or (_is_int(self.frame_window) and self.frame_window >= 0),
                f"MergeConfig.frame_window must be None (all frames) or an int >= 0; got {self.frame_window!r}")
 

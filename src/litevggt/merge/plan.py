@@ -92,6 +92,8 @@ class Partition:
     num_special: int
     grid: tuple[int, int]
     min_kept: int  # min over items of kept_len (padding exists iff min_kept < K)
+    max_absorbers: int = -1  # the largest absorber count over items (known on the host); -1: unknown
+    uniform: bool = False  # every item has the same slots and absorbers: no padding, no mask
 
     @property
     def batch_size(self) -> int:
@@ -220,7 +222,8 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
     protected cell this is ``K = S*T + Hp*Wp + (S-1) * (k + ceil(Hp/sr) * ceil(Wp/sc))``, the value
     returned. That holds whenever k is below the smallest cell's size (always for naive, k = 0; note
     that at grid sizes not divisible by the stride the partial cells are smaller, down to 1x1);
-    otherwise it is an upper bound and ``Partition.kept_len`` holds the exact count per item.
+    otherwise it is an upper bound and ``Partition.kept_len`` holds the exact count per item. With
+    ``protection="anchors_first"`` it is always exact (and the partition needs no host sync).
     Method ``"none"`` gives ``S * (T + Hp*Wp)``.
 
     Args:
@@ -237,7 +240,10 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
         return S * (T + HW)
     sr, sc = cfg.anchor_stride
     cells = math.ceil(Hp / sr) * math.ceil(Wp / sc)
-    return S * T + HW + (S - 1) * (cfg.num_protected(HW) + cells)
+    k = cfg.num_protected(HW)
+    if cfg.protection == "anchors_first":  # exact: every cell has its anchor, k among the rest
+        k = min(k, HW - cells)
+    return S * T + HW + (S - 1) * (k + cells)
 
 
 # ---------------------------------------------------------------------------------- partition
@@ -340,21 +346,32 @@ def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeCon
     T, HW = num_special, Hp * Wp
     N, BS = S * (T + HW), B * S
 
-    # Protection: top-k GA scores per frame, ties to the lowest index (stable sort).
+    sr, sc = cfg.anchor_stride
+    cells = math.ceil(Hp / sr) * math.ceil(Wp / sc)
+    anchors_first = cfg.protection == "anchors_first"
     k = cfg.num_protected(HW)
-    protected = torch.zeros(BS, HW, dtype=torch.bool, device=device)  # [B*S, Hp*Wp]
-    if k > 0:
-        assert scores is not None
-        flat = scores.reshape(BS, HW)  # [B*S, Hp*Wp]
-        if bool(torch.isnan(flat).any()):
-            raise ValueError("scores contain NaN")
-        top = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :k]  # [B*S, k]
-        protected.scatter_(1, top, True)
-
-    # Anchors: the lowest key among a cell's unprotected tokens.
+    if anchors_first:
+        k = min(k, HW - cells)
     key = _ANCHOR_KEYS[cfg.spec.anchor_key](scores, cfg, generator, (BS, Hp, Wp), device)  # [B*S, Hp, Wp]
-    eligible = ~protected.view(BS, Hp, Wp)  # [B*S, Hp, Wp]
-    anchor = _anchors(key, eligible, cfg.anchor_stride).reshape(B, S, HW)  # [B, S, Hp*Wp]
+    protected = torch.zeros(BS, HW, dtype=torch.bool, device=device)  # [B*S, Hp*Wp]
+    if anchors_first:
+        # Anchors first (the lowest key of every cell), then the top-k GA scores among the other
+        # tokens: every frame keeps the same number of tokens, known on the host.
+        anchor = _anchors(key, torch.ones_like(key, dtype=torch.bool), cfg.anchor_stride)  # [B*S, Hp, Wp]
+        if k > 0:
+            flat = scores.reshape(BS, HW).masked_fill(anchor.reshape(BS, HW), -math.inf)  # [B*S, Hp*Wp]
+            top = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :k]  # [B*S, k]
+            protected.scatter_(1, top, True)
+    else:
+        # The paper's order: protection (top-k GA scores per frame, ties to the lowest index), then the
+        # lowest key among each cell's unprotected tokens (a fully protected cell has no anchor).
+        if k > 0:
+            assert scores is not None
+            flat = scores.reshape(BS, HW)  # [B*S, Hp*Wp]
+            top = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :k]  # [B*S, k]
+            protected.scatter_(1, top, True)
+        anchor = _anchors(key, ~protected.view(BS, Hp, Wp), cfg.anchor_stride)  # [B*S, Hp, Wp]
+    anchor = anchor.reshape(B, S, HW)  # [B, S, Hp*Wp]
     protected = protected.view(B, S, HW)  # [B, S, Hp*Wp]
 
     src, dst, keep = int(TokenRole.SOURCE), int(TokenRole.DESTINATION), int(TokenRole.KEPT)
@@ -368,7 +385,13 @@ def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeCon
 
     kept = role != src  # [B, N]
     kept_len = kept.sum(dim=1)  # [B]
-    K, min_kept = int(kept_len.max()), int(kept_len.min())
+    uniform = anchors_first or k == 0  # every cell has an anchor: counts are the closed form's
+    if uniform:  # no host synchronisation
+        K = min_kept = S * T + HW + (S - 1) * (k + cells)
+        A = (S * T if cfg.specials_absorb else 0) + (HW - k) + (S - 1) * cells
+    else:
+        K, min_kept = int(kept_len.max()), int(kept_len.min())
+        A = -1
     order = torch.argsort((~kept).to(torch.int8), dim=1, stable=True)  # kept first, [B, N]
     kept_idx = order[:, :K].contiguous()  # [B, K]
     kept_mask = torch.arange(K, device=device) < kept_len[:, None]  # [B, K]
@@ -381,7 +404,7 @@ def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeCon
     return Partition(role=role, protected=protected, kept_idx=kept_idx, kept_mask=kept_mask,
                      kept_len=kept_len, is_absorber=is_absorber, src_idx=src_idx, src_mask=src_mask,
                      src_len=src_len, slot_of=slot_of, num_frames=S, num_special=T, grid=(Hp, Wp),
-                     min_kept=min_kept)
+                     min_kept=min_kept, max_absorbers=A, uniform=uniform)
 
 
 # ---------------------------------------------------------------------------------- matching
@@ -425,12 +448,12 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig,
     # Compare sources with absorbers only (not all K slots): absorbers first, stable, padded to the
     # largest count; only padding and frame_window need a mask, so the default path has none.
     n_abs = part.is_absorber.sum(1)  # [B]
-    A = int(n_abs.max())
+    A = part.max_absorbers if part.uniform else int(n_abs.max())  # uniform partitions: no host sync
     abs_slots = torch.sort((~part.is_absorber).to(torch.uint8), dim=1, stable=True).indices[:, :A]  # [B, A]
     abs_pos = part.kept_idx.gather(1, abs_slots)  # [B, A]
     abs_t = m.gather(1, abs_pos[..., None].expand(B, A, C)).transpose(1, 2)  # [B, C, A]
     abs_valid = part.is_absorber.gather(1, abs_slots)  # [B, A]
-    need_mask = bool((n_abs != A).any()) or cfg.frame_window is not None
+    need_mask = cfg.frame_window is not None or (not part.uniform and bool((n_abs != A).any()))
     abs_frame = abs_pos // P  # [B, A]
     first = (abs_frame == 0)[:, None, :]  # [B, 1, A]
 
