@@ -12,7 +12,6 @@ benchmarks/ and prints a table.
     python scripts/bench_export.py --frames 10 --repeats 5
 """
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 
 from litevggt.io import (
+    atomic_write_json,
     colmap_image_names,
     points_from_depth,
     write_cameras_json,
@@ -145,7 +145,7 @@ def main() -> None:
     }
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rec, indent=1) + "\n")
+    atomic_write_json(out, rec)
 
     keys = list(results[0]["seconds"])
     print(f"{'stage':28s}" + "".join(f"{'S=' + str(r['frames']) + ' s':>12s}{'MB':>9s}" for r in results))

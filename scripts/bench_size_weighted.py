@@ -6,7 +6,6 @@ Same block, tokens and plan for all three, interleaved repeats, medians. Writes 
     python scripts/bench_size_weighted.py --frames 192
 """
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from litevggt.io import atomic_write_json
 from litevggt.layers import Block, RotaryEmbedding2D, patch_positions
 from litevggt.merge import merged_attention
 from litevggt.merge import MergeConfig, build_partition, match
@@ -60,7 +60,7 @@ def main() -> None:
            "torch": torch.__version__, "tokens": N, "kept": plan.num_slots, "dim": C, "heads": a.heads,
            "median_s": med, "relative_to_plain": {k: v / med["plain"] for k, v in med.items()}, "runs_s": times}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(rec, indent=1))
+    atomic_write_json(a.out, rec)
     print({k: f"{v * 1000:.1f} ms ({rec['relative_to_plain'][k]:.2f}x)" for k, v in med.items()})
 
 

@@ -14,7 +14,6 @@ spread over weight seeds. Writes benchmarks/fidelity_cpu.json.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -25,6 +24,7 @@ import torch
 
 from litevggt import LiteVGGT, MergeConfig, VGGT
 from litevggt.bench import cpu_preset, make_images
+from litevggt.io import atomic_write_json
 from litevggt.testing import randomize_weights
 
 VARIANTS = {
@@ -87,7 +87,7 @@ def main() -> None:
               "images": f"{a.frames} frames {a.size[0]}x{a.size[1]} of the synthetic photo-textured room (orbit)",
               "seeds": a.seeds, "per_seed": rows, "summary": summary}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(record, indent=1))
+    atomic_write_json(a.out, record)
     w = max(map(len, summary))
     print(f"{'variant':{w}}  kept   tokens  depth   points  pose    ->frame0 cluster(mean/max)")
     for name, s in summary.items():

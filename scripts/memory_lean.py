@@ -50,6 +50,7 @@ def main() -> None:
     a = ap.parse_args()
     from litevggt import VGGTConfig
     from litevggt.config import CameraHeadConfig, DinoConfig, DPTConfig
+    from litevggt.io import atomic_write_json
 
     # VGGT-1B's depth (24 layer pairs, taps 4/11/17/23) at a CPU-sized width.
     cfg = VGGTConfig(embed_dim=a.embed_dim, num_heads=4, enable_track=False,
@@ -81,7 +82,7 @@ def main() -> None:
         "forward_growth_ratio_all_over_lean": full["forward_growth_mib"] / lean["forward_growth_mib"],
     }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(record, indent=1))
+    atomic_write_json(a.out, record)
     print(f"wrote {a.out}: growth lean {lean['forward_growth_mib']:.0f} MiB vs all {full['forward_growth_mib']:.0f} MiB")
 
 

@@ -154,7 +154,7 @@ def test_non_finite_weights_rejected_at_load_naming_the_key(tmp_path, full_sd, s
 
     def no_images(*a, **k):
         raise AssertionError("images were loaded although the checkpoint is unusable")
-    monkeypatch.setattr(images_mod, "load_and_preprocess_images_with_info", no_images)
+    monkeypatch.setattr(images_mod, "load_and_preprocess_images", no_images)
     code, _, err = run(["reconstruct", str(scene_dir), "--out", str(tmp_path / "o"), "--ckpt", str(ck),
                         "--config", "tiny", "--resolution", str(RES)], capsys)
     assert code == 2 and keys[0] in err and "non-finite" in err and keys[1] not in err, err

@@ -140,7 +140,7 @@ def test_memory_check_runs_before_images_are_loaded(scene_dir, tmp_path, capsys,
 
     def no_images(*a, **k):
         raise AssertionError("all images were loaded before the memory check")
-    monkeypatch.setattr(images_mod, "load_and_preprocess_images_with_info", no_images)
+    monkeypatch.setattr(images_mod, "load_and_preprocess_images", no_images)
     code, _, err = run(["reconstruct", str(scene_dir), "--out", str(tmp_path / "o"), *TINY], capsys)
     assert code == 2 and "exceeds" in err, err
 
@@ -200,14 +200,14 @@ def _photos(tmp_path: Path, hw: tuple[int, int], n: int = 3) -> Path:
 @pytest.mark.parametrize("fmt", ["bin", "txt"])
 def test_cameras_are_for_the_original_photos(hw, fmt, tmp_path, capsys):
     """A 3D point projected with the written camera lands on the photo pixel the model saw it at."""
-    from litevggt.utils.images import load_and_preprocess_images_with_info, list_images
+    from litevggt.utils.images import list_images, load_and_preprocess_images
     d = _photos(tmp_path, hw)
     out = tmp_path / "rec"
     code, _, err = run(["--quiet", "reconstruct", str(d), "--out", str(out), *TINY, "--colmap-format", fmt], capsys)
     assert code == 0, err
     cams = read_cameras_json(out / "cameras.json")
     model = read_colmap_model(out / "sparse" / "0")
-    _, infos = load_and_preprocess_images_with_info(list_images(d), target_size=RES)
+    _, infos = load_and_preprocess_images(list_images(d), target_size=RES, return_info=True)
     assert (model.image_size_hw == np.array(hw)).all() and (cams["image_size_hw"] == np.array(hw)).all()
     np.testing.assert_allclose(model.intrinsics, cams["intrinsics"], atol=1e-9)
     rng = np.random.default_rng(0)

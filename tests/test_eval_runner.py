@@ -258,3 +258,57 @@ def test_missing_root_and_malformed_layouts_are_clear(tmp_path, capsys):
 def test_7scenes_writer_refuses_other_intrinsics(tmp_path):
     with pytest.raises(ValueError, match="render_for_7scenes"):
         write_7scenes(render_scene(1, 56, 70, "orbit", 0, num_points=10), tmp_path)
+
+
+def _write_pfm(path, a: np.ndarray, endian: str, scale: float = 1.0) -> None:
+    kind = b"PF" if a.ndim == 3 else b"Pf"
+    h, w = a.shape[:2]
+    s = -scale if endian == "<" else scale
+    path.write_bytes(kind + f"\n{w} {h}\n{s}\n".encode() + np.flipud(a).astype(endian + "f4").tobytes())
+
+
+@pytest.mark.parametrize("endian", ["<", ">"])
+def test_read_pfm_grey_and_colour(tmp_path, endian):
+    rng = np.random.default_rng(0)
+    grey, rgb = rng.random((5, 7), np.float32) * 900, rng.random((4, 6, 3), np.float32)
+    _write_pfm(tmp_path / "g.pfm", grey, endian)
+    _write_pfm(tmp_path / "c.pfm", rgb, endian)
+    out = D.read_pfm(tmp_path / "g.pfm")
+    assert out.dtype == np.float32 and np.array_equal(out, grey)  # top row first
+    assert np.array_equal(D.read_pfm(tmp_path / "c.pfm"), rgb)  # channels in file order (R, G, B)
+    (tmp_path / "bad.pfm").write_bytes(b"P6\n2 2\n255\n" + bytes(12))
+    with pytest.raises(ValueError, match=r"bad\.pfm is not a readable PFM"):
+        D.read_pfm(tmp_path / "bad.pfm")
+
+
+def test_dataset_images_use_the_shared_extensions_and_natural_order(tmp_path):
+    from litevggt.utils.images import IMAGE_EXTENSIONS, natural_key
+
+    for name in ("img10.png", "IMG2.JPG", "img1.webp", "notes.txt", "img3.tif"):
+        (tmp_path / name).write_bytes(b"")
+    got = [p.name for p in D._images_in(tmp_path)]
+    assert got == ["img1.webp", "IMG2.JPG", "img3.tif", "img10.png"]
+    assert got == sorted(got, key=natural_key) and all(n[n.rindex("."):].lower() in IMAGE_EXTENSIONS for n in got)
+
+
+def test_exit_codes_are_shared_with_the_command_line(roots, tmp_path, capsys):
+    import signal
+
+    from litevggt.cli import Interrupted
+    from litevggt.runtime import UsageError, exit_code
+
+    assert exit_code(KeyboardInterrupt(), "p", interrupted="kept") == 130
+    assert capsys.readouterr().err.strip() == "p: interrupted by SIGINT; kept"
+    assert exit_code(Interrupted(signal.SIGTERM), "p") == 143
+    assert exit_code(UsageError("bad flag"), "p") == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "p: error: bad flag"
+    assert exit_code(PermissionError(13, "Permission denied", "/x/y"), "p") == 2
+    assert capsys.readouterr().err.strip() == "p: error: [Errno 13] Permission denied: '/x/y'"
+    assert exit_code(RuntimeError("boom"), "p") == 1
+    assert "unexpected failure: RuntimeError: boom" in capsys.readouterr().err
+    with pytest.raises(RuntimeError):
+        exit_code(RuntimeError("boom"), "p", debug=True)
+    # the eval command maps the same way: a bad --config is a usage error naming the flag
+    assert main(_common(tmp_path / "o", roots / "scannet", "scannet") + ["--config", str(tmp_path / "none.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("litevggt eval: error: --config") and len(err.strip().splitlines()) == 1

@@ -89,9 +89,9 @@ class _FullDisk:
 def _full_disk(monkeypatch):
     import builtins
 
-    import litevggt.io.export as export_mod
+    import litevggt.io._common as common_mod
 
-    monkeypatch.setattr(export_mod, "open", lambda *a, **k: _FullDisk(builtins.open(*a, **k)), raising=False)
+    monkeypatch.setattr(common_mod, "open", lambda *a, **k: _FullDisk(builtins.open(*a, **k)), raising=False)
 
 
 def test_atomic_write_full_disk_names_the_path_and_leaves_no_temp_file(tmp_path, monkeypatch):
@@ -124,12 +124,12 @@ def test_writers_on_a_full_disk_keep_the_old_file(tmp_path, monkeypatch):
 
 
 def test_atomic_write_failed_rename_and_unwritable_folder(tmp_path, monkeypatch):
-    import litevggt.io.export as export_mod
+    import litevggt.io._common as common_mod
 
     def no_rename(src, dst):
         raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
 
-    monkeypatch.setattr(export_mod.os, "replace", no_rename)
+    monkeypatch.setattr(common_mod.os, "replace", no_rename)
     target = tmp_path / "out.txt"
     with pytest.raises(PermissionError, match="cannot write .*out.txt"):
         with atomic_write(target, "w") as f:
@@ -197,13 +197,13 @@ def test_ply_rejects_bad_input(tmp_path):
 
 def test_ply_ascii_read(tmp_path):
     text = (
-        "ply\r\nformat ascii 1.0\ncomment hand written\nelement vertex 3\n"
+        "ply\nformat ascii 1.0\ncomment hand written\nelement vertex 3\n"
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\n"
         "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
         "0 0 0 255 0 0\n1.5 -2 3e-1 0 255 0\n  7 8 9   1 2 3 \n3 0 1 2\n"
     )
-    (tmp_path / "a.ply").write_text(text)
+    (tmp_path / "a.ply").write_text(text, newline="\r\n")  # CRLF line ends throughout
     p, c = read_ply(tmp_path / "a.ply")
     np.testing.assert_array_equal(p, np.array([[0, 0, 0], [1.5, -2, 0.3], [7, 8, 9]], dtype=np.float32))
     np.testing.assert_array_equal(c, [[255, 0, 0], [0, 255, 0], [1, 2, 3]])
@@ -217,6 +217,38 @@ def test_ply_big_endian_read(tmp_path):
     p, c = read_ply(tmp_path / "b.ply")
     np.testing.assert_array_equal(p, pts)
     assert c is None
+
+
+@pytest.mark.parametrize("corners", [3, 4])
+def test_ply_mesh_vertices_read_with_faces_after_them(tmp_path, corners):
+    import plyfile
+
+    rng = np.random.default_rng(3)
+    v = np.zeros(6, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+                           ("blue", "u1"), ("alpha", "u1")])
+    v["x"], v["red"] = rng.normal(size=6), rng.integers(0, 256, 6)
+    faces = np.empty(2, dtype=[("vertex_indices", "O")])
+    faces["vertex_indices"] = [np.arange(corners, dtype=np.int32), np.arange(1, corners + 1, dtype=np.int32)]
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(
+        faces, "face", len_types={"vertex_indices": "u1"}, val_types={"vertex_indices": "i4"})]).write(
+        str(tmp_path / "mesh.ply"))
+    p, c = read_ply(tmp_path / "mesh.ply")  # triangles: the memory-mapped path; quads: the general one
+    np.testing.assert_array_equal(p[:, 0], v["x"])
+    np.testing.assert_array_equal(c[:, 0], v["red"])
+
+
+def test_ply_read_errors_name_the_file(tmp_path):
+    (tmp_path / "no.ply").write_bytes(b"hello\n")
+    with pytest.raises(ValueError, match=r"no\.ply is not a PLY file"):
+        read_ply(tmp_path / "no.ply")
+    header = b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nend_header\n"
+    (tmp_path / "short.ply").write_bytes(header + b"\0" * 8)  # 2 of 5 records
+    with pytest.raises(ValueError, match=r"short\.ply: malformed or truncated"):
+        read_ply(tmp_path / "short.ply")
+    (tmp_path / "faces.ply").write_bytes(b"ply\nformat ascii 1.0\nelement face 0\n"
+                                         b"property list uchar int vertex_indices\nend_header\n")
+    with pytest.raises(ValueError, match="no 'vertex' element"):
+        read_ply(tmp_path / "faces.ply")
 
 
 def test_ply_cross_check_with_plyfile(tmp_path):

@@ -78,7 +78,8 @@ def _reference_roles(scores, T, cfg):
 # ---------------------------------------------------------------------------------------- config
 def test_config_defaults_and_presets():
     cfg = MergeConfig()
-    assert cfg == MergeConfig.paper()
+    assert cfg == MergeConfig.paper(protection="anchors_first") == MergeConfig.preset("default")
+    assert MergeConfig.paper().protection == "protect_first"
     assert (cfg.method, cfg.grad_weight, cfg.var_weight, cfg.protect_ratio) == ("ga", 0.7, 0.3, 0.1)
     assert cfg.anchor_stride == (2, 2) and cfg.recompute_layers == (0, 6, 12, 18)
     assert [layer for layer in range(24) if cfg.recompute_at(layer)] == [0, 6, 12, 18]

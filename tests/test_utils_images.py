@@ -10,10 +10,8 @@ import torch
 from litevggt.utils import (
     list_images,
     load_and_preprocess_images,
-    load_and_preprocess_images_with_info,
     load_image,
     preprocess_images,
-    preprocess_images_with_info,
 )
 from litevggt.utils.images import _exif_orientation
 
@@ -41,21 +39,21 @@ def _write(path, rgb_or_raw, bgr=True):
     [((300, 400), (392, 518)), ((400, 300), (518, 518)), ((100, 100), (518, 518)), ((1080, 1920), (294, 518))],
 )
 def test_crop_sizes(hw, expected):
-    x, (info,) = preprocess_images_with_info([_smooth(*hw)], mode="crop")
+    x, (info,) = preprocess_images([_smooth(*hw)], mode="crop", return_info=True)
     assert x.shape == (1, 3) + expected and x.dtype == torch.float32
     assert info.output_hw == expected and info.original_hw == hw and info.pad_top == info.pad_left == 0
 
 
 def test_crop_portrait_is_centre_crop():
     # 400x300 -> resized 686x518, rows [84, 602) kept
-    x, (info,) = preprocess_images_with_info([_smooth(400, 300)], mode="crop")
+    x, (info,) = preprocess_images([_smooth(400, 300)], mode="crop", return_info=True)
     assert info.resized_hw == (686, 518) and info.crop_top == 84 and info.content_hw == (518, 518)
 
 
 @pytest.mark.parametrize("hw, content", [((300, 400), (392, 518)), ((400, 300), (518, 392)), ((100, 100), (518, 518))])
 def test_pad_sizes_and_white_padding(hw, content):
     black = np.zeros(hw + (3,), np.uint8)
-    x, (info,) = preprocess_images_with_info([black], mode="pad")
+    x, (info,) = preprocess_images([black], mode="pad", return_info=True)
     assert x.shape == (1, 3, 518, 518)
     top, left = (518 - content[0]) // 2, (518 - content[1]) // 2
     assert (info.pad_top, info.pad_left, info.content_hw) == (top, left, content)
@@ -76,7 +74,7 @@ def test_python_round_half_to_even():
 def test_mixed_sizes_are_padded_white_centred_with_a_warning(caplog):
     imgs = [np.zeros((300, 400, 3), np.uint8), np.zeros((400, 300, 3), np.uint8)]
     with caplog.at_level(logging.WARNING, logger=LOGGER):
-        x, infos = preprocess_images_with_info(imgs, mode="crop")
+        x, infos = preprocess_images(imgs, mode="crop", return_info=True)
     assert x.shape == (2, 3, 518, 518)
     assert any("different sizes" in r.getMessage() for r in caplog.records)
     # the 392x518 landscape image sits at rows [63, 455)
@@ -132,7 +130,7 @@ def test_antialias_resize_is_close_to_pil_bicubic():
 
 
 def test_info_maps_points_back_to_original():
-    _, infos = preprocess_images_with_info([_smooth(400, 300), _smooth(300, 400)], mode="pad", target_size=112)
+    _, infos = preprocess_images([_smooth(400, 300), _smooth(300, 400)], mode="pad", target_size=112, return_info=True)
     for info in infos:
         pts = np.array([[0.0, 0.0], [17.5, 33.25], [info.original_hw[1] - 1.0, info.original_hw[0] - 1.0]])
         back = info.processed_to_original(info.original_to_processed(pts))
@@ -277,7 +275,7 @@ def test_load_and_preprocess_images(tmp_path):
     x = load_and_preprocess_images(paths, target_size=56)
     assert x.shape == (2, 3, 42, 56)
     assert torch.equal(x, preprocess_images([load_image(p) for p in paths], target_size=56))
-    x2, infos = load_and_preprocess_images_with_info([str(p) for p in paths], mode="pad", target_size=56)
+    x2, infos = load_and_preprocess_images([str(p) for p in paths], mode="pad", target_size=56, return_info=True)
     assert x2.shape == (2, 3, 56, 56) and infos[0].original_hw == (30, 40)
 
 

@@ -338,9 +338,9 @@ def run_bench(preset: str = "cpu", frames: tuple[int, ...] | None = None, varian
         "results": results,
         "summary": summarize(results),
     }
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1))
-    os.replace(tmp, out)
+    from .io import atomic_write_json  # here, not at the top: the memory-measuring child imports this module
+
+    atomic_write_json(out, record)
     if plot:
         try:
             plot_results(record, out.with_suffix(".png"))

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from .runtime import available_memory, exit_code, load_config, pick_device
+
 logger = logging.getLogger("litevggt")
 
 VIDEO_EXTS = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
@@ -269,58 +271,6 @@ def output_bytes(S: int, H: int, W: int, conf_threshold: float, sparse_per_frame
     return int(1.1 * (maps + dense + sparse)) + (1 << 20)
 
 
-def pick_device(name: str):
-    import torch
-
-    if name == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda")
-        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("--device cuda asked for, but torch sees no CUDA device")
-    if name == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise UserError("--device mps asked for, but MPS is not available")
-    return torch.device(name)
-
-
-def load_config(spec: str | None, have_ckpt: bool):
-    from .config import VGGTConfig
-
-    if spec is None:
-        return VGGTConfig() if have_ckpt else VGGTConfig.tiny()
-    if spec in ("vggt-1b", "tiny"):
-        return VGGTConfig.preset(spec)
-    p = Path(spec)
-    if not p.is_file():
-        raise UserError(f"--config {spec!r} is neither a preset (vggt-1b, tiny) nor a JSON file")
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UserError(f"--config {spec!r} is not a JSON file ({e})") from e
-    if not isinstance(data, dict):
-        raise UserError(f"--config {spec!r} must hold a JSON object; got {type(data).__name__}")
-    try:
-        return VGGTConfig.from_upstream(data) if "modules" in data else VGGTConfig.from_dict(data)
-    except (TypeError, ValueError) as e:
-        raise UserError(f"--config {spec!r} is not a valid VGGTConfig: {e}") from e
-
-
-def available_memory(device) -> int | None:
-    import torch
-
-    if device.type == "cuda":
-        return int(torch.cuda.mem_get_info(device)[0])
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
 # ---------------------------------------------------------------------------------------- reconstruct
 def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
     """Check everything that can be checked, run the model, write the result set (see the README)."""
@@ -332,7 +282,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     from .merge import MergeConfig
     from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri
-    from .utils.images import load_and_preprocess_images_with_info
+    from .utils.images import load_and_preprocess_images
 
     from tqdm import tqdm
 
@@ -383,7 +333,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             t0 = time.perf_counter()
             paths = plan.paths if plan.video is None else \
                 extract_video_frames(plan.video, args.stride, args.max_frames, Path(tmp) / "video")
-            images, infos = load_and_preprocess_images_with_info(paths, mode="crop", target_size=args.resolution)
+            images, infos = load_and_preprocess_images(paths, mode="crop", target_size=args.resolution, return_info=True)
             distinct = sorted({tuple(i.content_hw) for i in infos})
             if len(distinct) > 1 and not args.pad_mixed:
                 raise UserError(f"the {len(paths)} images have {len(distinct)} different sizes after resizing "
@@ -781,27 +731,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"export {t['export_s']:.2f}s; points.ply ({s['points']['dense']} points), sparse/0 "
                   f"({args.colmap_format}, {s['points']['sparse']} points), cameras.json, depth/, summary.json")
         return 0
-    except KeyboardInterrupt as e:
-        signum = getattr(e, "signum", signal.SIGINT)
-        state = ctx.results.state() if ctx.results is not None else f"nothing was written to {args.out!r}" \
+    except (KeyboardInterrupt, Exception) as e:
+        res = ctx.results
+
+        def explain(exc: BaseException, msg: str) -> str:  # the file as it would have been; the state left
+            if res is not None and res.staging_name:
+                msg = msg.replace(res.staging_name, str(res.out))
+            if res is not None and isinstance(exc, OSError) and not isinstance(exc, FileNotFoundError):
+                msg += f"; {res.state()}"
+            return msg
+
+        left = res.state() if res is not None else f"nothing was written to {args.out!r}" \
             if hasattr(args, "out") else "nothing was written"
-        print(f"litevggt: interrupted by {signal.Signals(signum).name}; {state}", file=sys.stderr)
-        return EXIT_SIGNAL.get(signum, 130)
-    except (UserError, ValueError, TypeError, FileNotFoundError, ImportError, OSError) as e:
-        if args.debug:
-            raise
-        msg = str(e)
-        if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
-            msg += f" ({e.filename})"
-        if ctx.results is not None and ctx.results.staging_name:  # name the file as it would have been
-            msg = msg.replace(ctx.results.staging_name, str(ctx.results.out))
-        if ctx.results is not None and isinstance(e, OSError) and not isinstance(e, FileNotFoundError):
-            msg += f"; {ctx.results.state()}"
-        print(f"litevggt: error: {msg}", file=sys.stderr)
-        return 2
-    except Exception as e:  # noqa: BLE001
-        if args.debug:
-            raise
-        print(f"litevggt: unexpected failure: {type(e).__name__}: {e} (rerun with --debug for the traceback)",
-              file=sys.stderr)
-        return 1
+        return exit_code(e, "litevggt", debug=args.debug, usage=(UserError,), interrupted=left, explain=explain)

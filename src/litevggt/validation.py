@@ -2,8 +2,26 @@
 
 from __future__ import annotations
 
+from typing import Any, Optional
+
+import numpy as np
 import torch
 from torch import Tensor
+
+
+def is_int(x: Any) -> bool:
+    """A Python or numpy integer, not a bool."""
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def check_int(x: Any, name: str, low: int = 1, allow_none: bool = False) -> Optional[int]:
+    """``x`` as an ``int`` when it is an integer >= ``low`` (or None, with ``allow_none``); else ValueError
+    naming ``name``, the expectation and the value."""
+    if x is None and allow_none:
+        return None
+    if not is_int(x) or x < low:
+        raise ValueError(f"{name} must be an integer >= {low}{' or None' if allow_none else ''}; got {x!r}")
+    return int(x)
 
 
 def check_images(images: object, patch_size: int, name: str = "images", check_range: bool = True) -> Tensor:

@@ -36,7 +36,8 @@ import cv2
 import numpy as np
 import torch
 
-from .synthetic import SyntheticScene, _atomic_write, render_scene
+from ..io import atomic_write_bytes, write_ply
+from .synthetic import SyntheticScene, render_scene
 
 PathLike = Union[str, os.PathLike]
 
@@ -80,8 +81,6 @@ def _world_from_camera(scene: SyntheticScene) -> np.ndarray:
 
 def write_scannet(scene: SyntheticScene, root: PathLike, name: str = "scene0000_00", jpeg_quality: int = 95) -> Path:
     """Write ``scene`` as ``ROOT/<name>/`` in the processed ScanNet layout; returns the scene folder."""
-    from ..io import write_ply
-
     if not isinstance(scene, SyntheticScene):
         raise TypeError(f"scene must be a SyntheticScene; got {type(scene).__name__}")
     d = Path(root) / name
@@ -91,14 +90,14 @@ def write_scannet(scene: SyntheticScene, root: PathLike, name: str = "scene0000_
     depth = scene.depth.detach().cpu().double().numpy()
     P = _world_from_camera(scene)
     for i in range(scene.num_frames):
-        _atomic_write(d / "color" / f"{i}.jpg", _encode(cv2.cvtColor(rgb[i], cv2.COLOR_RGB2BGR), ".jpg",
-                                                        (cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality))))
-        _atomic_write(d / "depth" / f"{i}.png", _encode(_depth_mm(depth[i], 0), ".png"))
-        _atomic_write(d / "pose" / f"{i}.txt", _matrix_text(P[i]))
+        atomic_write_bytes(d / "color" / f"{i}.jpg", _encode(cv2.cvtColor(rgb[i], cv2.COLOR_RGB2BGR), ".jpg",
+                                                             (cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality))))
+        atomic_write_bytes(d / "depth" / f"{i}.png", _encode(_depth_mm(depth[i], 0), ".png"))
+        atomic_write_bytes(d / "pose" / f"{i}.txt", _matrix_text(P[i]))
     K = np.eye(4)
     K[:3, :3] = scene.intrinsics[0].detach().cpu().double().numpy()
-    _atomic_write(d / "intrinsic" / "intrinsic_color.txt", _matrix_text(K))
-    _atomic_write(d / "intrinsic" / "intrinsic_depth.txt", _matrix_text(K))
+    atomic_write_bytes(d / "intrinsic" / "intrinsic_color.txt", _matrix_text(K))
+    atomic_write_bytes(d / "intrinsic" / "intrinsic_depth.txt", _matrix_text(K))
     write_ply(d / f"{name}_vh_clean_2.ply", scene.points.detach().cpu().double().numpy(),
               scene.colors.detach().cpu().float().clamp(0, 1).numpy())
     return d
@@ -137,10 +136,10 @@ def write_7scenes(scene: SyntheticScene, root: PathLike, scene_name: str = "synt
     P = _world_from_camera(scene)
     for i in range(scene.num_frames):
         stem = f"frame-{i:06d}"
-        _atomic_write(d / f"{stem}.color.png", _encode(cv2.cvtColor(rgb[i], cv2.COLOR_RGB2BGR), ".png"))
-        _atomic_write(d / f"{stem}.depth.png", _encode(_depth_mm(depth[i], 65535), ".png"))
-        _atomic_write(d / f"{stem}.pose.txt", _matrix_text(P[i]))
+        atomic_write_bytes(d / f"{stem}.color.png", _encode(cv2.cvtColor(rgb[i], cv2.COLOR_RGB2BGR), ".png"))
+        atomic_write_bytes(d / f"{stem}.depth.png", _encode(_depth_mm(depth[i], 65535), ".png"))
+        atomic_write_bytes(d / f"{stem}.pose.txt", _matrix_text(P[i]))
     seqs = sorted(int(p.name[4:]) for p in d.parent.iterdir() if p.is_dir() and p.name.startswith("seq-")
                   and p.name[4:].isdigit())
-    _atomic_write(d.parent / "TestSplit.txt", "".join(f"sequence{s}\n" for s in seqs).encode())
+    atomic_write_bytes(d.parent / "TestSplit.txt", "".join(f"sequence{s}\n" for s in seqs).encode())
     return d

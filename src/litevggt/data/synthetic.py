@@ -31,7 +31,6 @@ The textures are the JPEG files in ``litevggt/data/assets`` (see ``LICENSES.md``
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -43,6 +42,9 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from ..io import atomic_write, atomic_write_bytes, atomic_write_json
+from ..validation import check_int
 
 logger = logging.getLogger(__name__)
 
@@ -202,7 +204,7 @@ class Scene:
         Args:
             seed: non-negative integer; the layout uses the stream ``default_rng([seed, 0])``.
         """
-        seed = _check_seed(seed)
+        seed = check_int(seed, "seed", low=0)
         rng = np.random.default_rng([seed, 0])
         hx, hz = 3.0 + float(rng.uniform(-0.3, 0.3)), 3.0 + float(rng.uniform(-0.3, 0.3))
         floor_y, ceil_y = 1.4, -1.3 - float(rng.uniform(0.0, 0.3))
@@ -293,8 +295,8 @@ class Scene:
         Returns:
             ``images [S, 3, H, W]`` in [0, 1] and ``depth [S, H, W]`` (> 0), both in the input's dtype.
         """
-        height, width = _check_size(height, "height"), _check_size(width, "width")
-        chunk_rays = _check_size(chunk_rays, "chunk_rays")
+        height, width = check_int(height, "height"), check_int(width, "width")
+        chunk_rays = check_int(chunk_rays, "chunk_rays")
         if not (isinstance(extrinsics, torch.Tensor) and extrinsics.ndim == 3 and extrinsics.shape[1:] == (3, 4)):
             raise ValueError(f"extrinsics must be a tensor [S, 3, 4]; got {_shape_of(extrinsics)}")
         S = extrinsics.shape[0]
@@ -354,9 +356,8 @@ class Scene:
         Returns:
             ``points [M, 3]`` (world) and ``colors [M, 3]`` in [0, 1].
         """
-        if isinstance(num_points, bool) or not isinstance(num_points, (int, np.integer)) or num_points < 1:
-            raise ValueError(f"num_points must be an integer >= 1; got {num_points!r}")
-        seed = _check_seed(seed)
+        check_int(num_points, "num_points")
+        seed = check_int(seed, "seed", low=0)
         rng = np.random.default_rng([seed, 2])
         rects = self._surface_rects()  # (origin, edge_a, edge_b, normal)
         areas = np.array([np.linalg.norm(np.cross(ea, eb)) for _, ea, eb, _ in rects]
@@ -784,8 +785,8 @@ def pinhole_intrinsics(
     Returns:
         ``[S, 3, 3]``.
     """
-    _check_frames(num_frames)
-    H, W = _check_size(height, "height"), _check_size(width, "width")
+    check_int(num_frames, "num_frames")
+    H, W = check_int(height, "height"), check_int(width, "width")
     if not 1.0 <= float(fov_x_degrees) <= 170.0:
         raise ValueError(f"fov_x_degrees must be in [1, 170]; got {fov_x_degrees!r}")
     f = W / (2.0 * math.tan(math.radians(float(fov_x_degrees)) / 2.0))
@@ -852,8 +853,8 @@ def camera_trajectory(
     """
     if kind not in TRAJECTORIES:
         raise ValueError(f"trajectory must be one of {TRAJECTORIES}; got {kind!r}")
-    S = _check_frames(num_frames)
-    seed = _check_seed(seed)
+    S = check_int(num_frames, "num_frames")
+    seed = check_int(seed, "seed", low=0)
     rng = np.random.default_rng([seed, 1])
     lo, hi = np.asarray(scene.room_lo, float), np.asarray(scene.room_hi, float)
     ctr = (lo + hi) / 2
@@ -993,11 +994,11 @@ def render_scene(
         A :class:`SyntheticScene` (images ``[S, 3, H, W]``, depth ``[S, H, W]``, intrinsics ``[S, 3, 3]``,
         extrinsics ``[S, 3, 4]``, points / colors ``[M, 3]``).
     """
-    S = _check_frames(num_frames)
-    H, W = _check_size(height, "height"), _check_size(width, "width")
+    S = check_int(num_frames, "num_frames")
+    H, W = check_int(height, "height"), check_int(width, "width")
     if trajectory not in TRAJECTORIES:
         raise ValueError(f"trajectory must be one of {TRAJECTORIES}; got {trajectory!r}")
-    seed = _check_seed(seed)
+    seed = check_int(seed, "seed", low=0)
     if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
         raise TypeError(f"dtype must be a floating torch.dtype; got {dtype!r}")
     if scene is None:
@@ -1021,22 +1022,9 @@ def render_scene(
 # ------------------------------------------------------------------------------------------------
 # writing
 # ------------------------------------------------------------------------------------------------
-def _atomic_write(path: Path, data: Union[bytes, str]) -> None:
-    """Write ``data`` (str as UTF-8) through :func:`litevggt.io.atomic_write` (temporary sibling, then rename)."""
-    from ..io import atomic_write
-
-    if isinstance(data, str):
-        data = data.encode("utf-8")
-    with atomic_write(path, "wb") as fh:
-        fh.write(data)
-
-
-def _npy_bytes(arr: np.ndarray) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    np.save(buf, arr, allow_pickle=False)
-    return buf.getvalue()
+def _save_npy(path: Path, arr: np.ndarray) -> None:
+    with atomic_write(path, "wb") as f:
+        np.save(f, arr, allow_pickle=False)
 
 
 def write_image_folder(
@@ -1078,8 +1066,8 @@ def write_image_folder(
         ok, enc = cv2.imencode(f".{fmt}", cv2.cvtColor(imgs[k], cv2.COLOR_RGB2BGR), params)
         if not ok:
             raise RuntimeError(f"OpenCV could not encode frame {name} as {fmt}")
-        _atomic_write(folder / f"{name}.{fmt}", enc.tobytes())
-        _atomic_write(folder / "depth" / f"{name}.npy", _npy_bytes(depth[k]))
+        atomic_write_bytes(folder / f"{name}.{fmt}", enc.tobytes())
+        _save_npy(folder / "depth" / f"{name}.npy", depth[k])
         files.append(f"{name}.{fmt}")
     H, W = scene.image_size
     meta = {
@@ -1098,36 +1086,14 @@ def write_image_folder(
         "extrinsics": scene.extrinsics.detach().cpu().double().tolist(),
     }
     if write_points:
-        _atomic_write(folder / "points.npy", _npy_bytes(scene.points.detach().cpu().float().numpy()))
-        _atomic_write(folder / "colors.npy", _npy_bytes(scene.colors.detach().cpu().float().numpy()))
-    _atomic_write(folder / "cameras.json", json.dumps(meta, indent=1).encode("utf-8"))
+        _save_npy(folder / "points.npy", scene.points.detach().cpu().float().numpy())
+        _save_npy(folder / "colors.npy", scene.colors.detach().cpu().float().numpy())
+    atomic_write_json(folder / "cameras.json", meta)
     return folder
 
 
 # ------------------------------------------------------------------------------------------------
 # argument checks
 # ------------------------------------------------------------------------------------------------
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-
-
-def _check_size(x, name: str) -> int:
-    if not _is_int(x) or x <= 0:
-        raise ValueError(f"{name} must be a positive integer; got {x!r}")
-    return int(x)
-
-
-def _check_frames(x) -> int:
-    if not _is_int(x) or x < 1:
-        raise ValueError(f"num_frames must be an integer >= 1; got {x!r}")
-    return int(x)
-
-
-def _check_seed(x) -> int:
-    if not _is_int(x) or x < 0:
-        raise ValueError(f"seed must be a non-negative integer; got {x!r}")
-    return int(x)
-
-
 def _shape_of(x) -> str:
     return str(tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__

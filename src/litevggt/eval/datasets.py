@@ -44,6 +44,8 @@ from typing import Dict, List, Optional, Sequence, Tuple, Type, Union
 import cv2
 import numpy as np
 
+from ..utils.images import is_image_file, natural_key
+
 logger = logging.getLogger(__name__)
 
 PathLike = Union[str, os.PathLike]
@@ -61,7 +63,6 @@ SCANNET_FRAME_COUNTS = (1000, 496, 296, 96)
 SEVEN_SCENES_INTRINSICS = (525.0, 525.0, 320.0, 240.0)
 #: NRGBD intrinsics ``(fx, fy, cx, cy)`` at 640 x 480.
 NRGBD_INTRINSICS = (554.2562584220408, 554.2562584220408, 320.0, 240.0)
-_IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 LAYOUTS: Dict[str, str] = {
     "scannet": (
@@ -241,21 +242,15 @@ def read_mvsnet_cam(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def read_pfm(path: PathLike) -> np.ndarray:
-    """A PFM image (``Pf`` grey or ``PF`` colour) as float32, top row first."""
-    with open(path, "rb") as f:
-        header = f.readline().strip()
-        if header not in (b"PF", b"Pf"):
-            raise ValueError(f"{path} is not a PFM file")
-        dims = f.readline().split()
-        w, h = int(dims[0]), int(dims[1])
-        scale = float(f.readline().strip())
-        endian = "<" if scale < 0 else ">"
-        c = 3 if header == b"PF" else 1
-        data = np.frombuffer(f.read(w * h * c * 4), dtype=endian + "f4")
-    if data.size != w * h * c:
-        raise ValueError(f"{path}: truncated PFM data")
-    img = data.reshape(h, w, c) if c == 3 else data.reshape(h, w)
-    return np.flipud(img).astype(np.float32)
+    """A PFM image (``Pf`` grey ``[h, w]`` or ``PF`` colour ``[h, w, 3]`` RGB) as float32, top row first.
+
+    Decoded by OpenCV, which divides the values by the header's scale magnitude (1 in the files
+    MVSNet-style tools write, so the values are as stored).
+    """
+    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.float32:
+        raise ValueError(f"{path} is not a readable PFM file (missing, not PFM, or truncated)")
+    return np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img  # OpenCV's BGR -> RGB
 
 
 def pt3d_to_opencv(R, T) -> np.ndarray:
@@ -277,12 +272,8 @@ def _inv_se3(P: np.ndarray) -> np.ndarray:
 
 
 def _images_in(folder: Path) -> List[Path]:
-    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _IMAGE_EXTS),
-                  key=lambda p: _natural(p.name))
-
-
-def _natural(s: str):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+    """The image files of ``folder`` (:data:`~litevggt.utils.images.IMAGE_EXTENSIONS`) in natural order."""
+    return sorted((p for p in folder.iterdir() if p.is_file() and is_image_file(p)), key=lambda p: natural_key(p.name))
 
 
 def _scaled_intrinsics(base: Tuple[float, float, float, float], hw: Tuple[int, int], S: int) -> np.ndarray:
@@ -475,7 +466,7 @@ class SevenScenes(EvalDataset):
 
     def load(self, name: str) -> EvalScene:
         d = self._seqs[name]
-        colors = sorted(d.glob("frame-*.color.png"), key=lambda p: _natural(p.name))
+        colors = sorted(d.glob("frame-*.color.png"), key=lambda p: natural_key(p.name))
         stems = [p.name[: -len(".color.png")] for p in colors]
         keep = list(range(0, len(stems), self.kf_every))
         keep = [keep[i] for i in uniform_indices(len(keep), self.frames)]
@@ -597,7 +588,7 @@ class DTU(EvalDataset):
         super().__init__(root)
         self.frames, self.depth_max = frames, depth_max
         found = sorted((d.name for d in self.root.iterdir() if d.is_dir() and re.fullmatch(r"scan\d+", d.name)),
-                       key=_natural)
+                       key=natural_key)
         if scenes is not None:
             found = [s for s in found if s in set(scenes)]
         if not found:
@@ -823,9 +814,9 @@ def open_dataset(name: str, root: PathLike, **options) -> EvalDataset:
 def load_scene_images(scene: EvalScene, resolution: int = 518):
     """``(images [S, 3, H, W] float32 in [0, 1], infos)``: VGGT's ``"crop"`` preprocessing at width
     ``resolution`` (a multiple of 14; height rounded to a multiple of 14, centre-cropped to ``resolution``)."""
-    from ..utils.images import load_and_preprocess_images_with_info
+    from ..utils.images import load_and_preprocess_images
 
-    return load_and_preprocess_images_with_info(scene.image_paths, mode="crop", target_size=resolution)
+    return load_and_preprocess_images(scene.image_paths, mode="crop", target_size=resolution, return_info=True)
 
 
 def depth_to_model_grid(depth: np.ndarray, info) -> np.ndarray:

@@ -35,7 +35,8 @@ Outputs in ``--out``: ``scenes/<method>/<scene>.json`` (one per finished scene, 
 moment it finishes: an interrupted run loses nothing, and a rerun skips finished scenes; a scene file made
 with different settings stops the run unless ``--restart``), ``results.json`` (everything, per method: the
 means over scenes) and ``results.md`` (the summary table, methods side by side, and a per-scene table).
-Exit codes: 0 success, 2 bad usage or input (one line), 1 a scene failed or another error.
+Exit codes (:func:`litevggt.runtime.exit_code`, as ``litevggt``): 0 success, 2 bad usage or input (one line),
+1 a scene failed or another error, 130 Ctrl-C (the finished scenes are kept).
 """
 
 from __future__ import annotations
@@ -54,7 +55,10 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
+from ..io import atomic_write, atomic_write_json
+from ..runtime import exit_code, load_config, pick_device
 from . import metrics as M
 from .datasets import (EvalDataset, EvalScene, depth_to_model_grid, intrinsics_to_model_grid, load_scene_images,
                        open_dataset)
@@ -135,30 +139,6 @@ class EvalOptions:
 # ------------------------------------------------------------------------------------------------
 # models
 # ------------------------------------------------------------------------------------------------
-def _load_config(spec: Optional[str], have_ckpt: bool):
-    from ..config import VGGTConfig
-
-    if spec is None:
-        cfg = VGGTConfig() if have_ckpt else VGGTConfig.tiny()
-    elif spec in ("vggt-1b", "tiny"):
-        cfg = VGGTConfig.preset(spec)
-    else:
-        p = Path(spec)
-        if not p.is_file():
-            raise ValueError(f"config {spec!r} is neither a preset (vggt-1b, tiny) nor a JSON file")
-        data = json.loads(p.read_text())
-        cfg = VGGTConfig.from_upstream(data) if "modules" in data else VGGTConfig.from_dict(data)
-    return cfg.replace(enable_track=False)
-
-
-def _pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' asked for, but torch sees no CUDA device")
-    return torch.device(name)
-
-
 def build_model(method: str, opts: EvalOptions, device: torch.device) -> Tuple[torch.nn.Module, str]:
     """``(model in eval mode on device, fp8 backend used)``: ``vggt`` = :class:`VGGT`, ``lite`` = LiteVGGT with
     the paper's merging, ``naive`` = LiteVGGT with naive merging; random weights (seed 0) without a checkpoint."""
@@ -166,7 +146,7 @@ def build_model(method: str, opts: EvalOptions, device: torch.device) -> Tuple[t
     from ..merge import MergeConfig
     from ..models.vggt import VGGT
 
-    cfg = _load_config(opts.config, opts.ckpt is not None)
+    cfg = load_config(opts.config, opts.ckpt is not None).replace(enable_track=False)
     if opts.ckpt is not None:
         base = VGGT.from_pretrained(opts.ckpt, config=cfg)
     else:
@@ -404,12 +384,8 @@ def _jsonable(x: Any) -> Any:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    from ..io import atomic_write
-
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path, "w") as f:
-        json.dump(_jsonable(data), f, indent=1, allow_nan=False)
-        f.write("\n")
+    atomic_write_json(path, _jsonable(data), allow_nan=False)
 
 
 def _settings(opts: EvalOptions, dataset: EvalDataset, method: str) -> Dict[str, Any]:
@@ -505,31 +481,13 @@ def markdown_table(result: Dict[str, Any]) -> str:
 # ------------------------------------------------------------------------------------------------
 # the run
 # ------------------------------------------------------------------------------------------------
-class _Progress:
-    """tqdm over scenes when it is installed and wanted, else a log line per scene."""
-
-    def __init__(self, total: int, enabled: bool, desc: str) -> None:
-        self.bar = None
-        self.total, self.done, self.desc = total, 0, desc
-        if enabled:
-            try:
-                from tqdm.auto import tqdm
-
-                self.bar = tqdm(total=total, desc=desc, unit="scene", file=sys.stderr)
-            except ImportError:
-                pass
-
-    def step(self, text: str) -> None:
-        self.done += 1
-        if self.bar is not None:
-            self.bar.set_postfix_str(text, refresh=False)
-            self.bar.update(1)
-        else:
-            logger.info("[%s %d/%d] %s", self.desc, self.done, self.total, text)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+def _step(bar: tqdm, desc: str, i: int, text: str) -> None:
+    """Scene ``i`` of the bar's total is done: the bar's postfix, or (progress off) a log line."""
+    if bar.disable:
+        logger.info("[%s %d/%d] %s", desc, i, bar.total, text)
+    else:
+        bar.set_postfix_str(text, refresh=False)
+        bar.update(1)
 
 
 def _dataset_options(opts: EvalOptions) -> Dict[str, Any]:
@@ -555,7 +513,7 @@ def run_eval(opts: EvalOptions) -> Dict[str, Any]:
     if out.exists() and not out.is_dir():
         raise ValueError(f"out {str(out)!r} exists and is not a folder")
     names = ds.scene_names()
-    device = _pick_device(opts.device)
+    device = pick_device(opts.device)
     if opts.ckpt is None:
         logger.warning("no checkpoint: RANDOM weights (%s config); the numbers only exercise the pipeline",
                        opts.config or "tiny")
@@ -585,9 +543,10 @@ def run_eval(opts: EvalOptions) -> Dict[str, Any]:
         if done:
             logger.info("%s: %d of %d scenes already finished in %s; skipping them", method, len(done), len(names), mdir)
         model = None
-        bar = _Progress(len(todo), opts.progress and bool(todo), f"{ds.name}/{method}")
+        desc = f"{ds.name}/{method}"
+        bar = tqdm(total=len(todo), desc=desc, unit="scene", file=sys.stderr, disable=not (opts.progress and todo))
         try:
-            for name in todo:
+            for i, name in enumerate(todo, 1):
                 if model is None:
                     model, fp8_used[method] = build_model(method, opts, device)
                 try:
@@ -605,7 +564,7 @@ def run_eval(opts: EvalOptions) -> Dict[str, Any]:
                     failed.setdefault(method, {})[name] = msg
                     if device.type == "cuda":
                         torch.cuda.empty_cache()
-                    bar.step(f"{name}: FAILED")
+                    _step(bar, desc, i, f"{name}: FAILED")
                     continue
                 rec.update(method=method, settings=settings, fp8_backend=fp8_used.get(method, "off"))
                 _write_json(mdir / f"{name}.json", rec)
@@ -613,7 +572,7 @@ def run_eval(opts: EvalOptions) -> Dict[str, Any]:
                 done[name] = rec
                 key = HEADLINE[ds.protocol]
                 val = rec["metrics"].get(key)
-                bar.step(f"{name}: {key} {_fmt(val, key)}, {rec['time_s']:.2f} s")
+                _step(bar, desc, i, f"{name}: {key} {_fmt(val, key)}, {rec['time_s']:.2f} s")
         finally:
             bar.close()
             del model
@@ -631,8 +590,6 @@ def run_eval(opts: EvalOptions) -> Dict[str, Any]:
     result["settings"].pop("method", None)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "results.json", result)
-    from ..io import atomic_write
-
     with atomic_write(out / "results.md", "w") as f:
         f.write(markdown_table(_jsonable(result)))
     return result
@@ -677,7 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ckpt", help="checkpoint path or Hugging Face repo id; without it: random weights")
     ap.add_argument("--config", help="vggt-1b | tiny | a config JSON (default: vggt-1b with --ckpt, else tiny)")
     ap.add_argument("--fp8", default="off", choices=["off", "auto", "te", "torch", "emulate"])
-    ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
     ap.add_argument("--conf-threshold", type=float,
                     help="absolute depth-confidence threshold (default: 3 for scannet/tnt, 0 otherwise)")
     ap.add_argument("--points", default="depth", choices=["depth", "head"],
@@ -719,20 +676,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             anno_dir=a.anno_dir, seed=a.seed, restart=a.restart, progress=not (a.no_progress or a.quiet),
             workers=a.workers)
         res = run_eval(opts)
-    except KeyboardInterrupt:
-        print(f"litevggt eval: interrupted; finished scenes are kept in {a.out}/scenes; rerun the same command to "
-              "resume", file=sys.stderr)
-        return 130
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as e:
-        if a.debug:
-            raise
-        print(f"litevggt eval: error: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:  # noqa: BLE001
-        if a.debug:
-            raise
-        print(f"litevggt eval: unexpected failure: {type(e).__name__}: {e} (rerun with --debug)", file=sys.stderr)
-        return 1
+    except (KeyboardInterrupt, Exception) as e:
+        return exit_code(e, "litevggt eval", debug=a.debug,
+                         interrupted=f"finished scenes are kept in {a.out}/scenes; rerun the same command to resume")
     if not a.quiet:
         sys.stdout.write(markdown_table(_jsonable(res)))
         print(f"wrote {a.out}/results.json, results.md ({res['computed_scenes']} scenes computed now)")

@@ -1,6 +1,7 @@
 """File exports of VGGT predictions: PLY point clouds, COLMAP models (binary and text), cameras JSON, depth maps.
 
-numpy arrays in, files out; every writer is atomic (see :func:`atomic_write`). Conventions are in
+numpy arrays in, files out; every writer is atomic (see :func:`atomic_write`; :func:`atomic_write_json` and
+:func:`atomic_write_bytes` are the one-call forms the rest of litevggt writes with). Conventions are in
 :mod:`litevggt.io.export` (cameras, pixels) and :mod:`litevggt.io.colmap` (COLMAP's half-pixel shift).
 """
 
@@ -20,8 +21,8 @@ from .colmap import (
     write_colmap_model,
     write_colmap_text,
 )
+from ._common import atomic_write, atomic_write_bytes, atomic_write_json
 from .export import (
-    atomic_write,
     points_from_depth,
     read_cameras_json,
     read_depth_preview,
@@ -32,7 +33,7 @@ from .export import (
 from .ply import read_ply, read_ply_vertices, write_ply
 
 __all__ = [
-    "atomic_write", "unique_stems",
+    "atomic_write", "atomic_write_json", "atomic_write_bytes", "unique_stems",
     "write_ply", "read_ply", "read_ply_vertices",
     "write_colmap_text", "read_colmap_text", "write_colmap_binary", "read_colmap_binary", "read_colmap_records",
     "write_colmap_model", "read_colmap_model", "colmap_image_names",

@@ -39,7 +39,6 @@ the walk from one variable-length record to the next; see :func:`_track_lengths`
 from __future__ import annotations
 
 import logging
-import os
 import posixpath
 import re
 import struct
@@ -50,11 +49,10 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, NamedTuple, Opt
 import numpy as np
 
 from ..utils.geometry import mat_to_quat, quat_to_mat
-from .export import _check_cameras, _check_names, _colors_uint8, _image_sizes, _to_numpy, atomic_write
+from ._common import PathLike, atomic_write, check_cameras, check_names, colors_uint8, image_sizes, to_numpy
 
 logger = logging.getLogger(__name__)
 
-PathLike = Union[str, os.PathLike]
 
 __all__ = [
     "ColmapCamera",
@@ -261,7 +259,7 @@ class ColmapPoints3D:
                              f"and track_point2d_idx [K]; got {offsets.shape}, {p2d.shape}")
         object.__setattr__(self, "ids", ids)
         object.__setattr__(self, "xyz", xyz)
-        object.__setattr__(self, "rgb", _colors_uint8(rgb, "points3D rgb"))
+        object.__setattr__(self, "rgb", colors_uint8(rgb, "points3D rgb"))
         object.__setattr__(self, "error", error)
         object.__setattr__(self, "track_offsets", offsets)
         object.__setattr__(self, "track_image_ids", img)
@@ -1016,24 +1014,24 @@ def write_colmap_model(
         ValueError: wrong shapes, non-rotations, skewed intrinsics, bad tracks, a name with whitespace
             or a control character, duplicate names (the offending name is given).
     """
-    E, K = _check_cameras(extrinsics, intrinsics)
+    E, K = check_cameras(extrinsics, intrinsics)
     S = E.shape[0]
-    names = _check_names(names, S)
+    names = check_names(names, S)
     for i, name in enumerate(names):  # per frame
         if not name:
             raise ValueError(f"names[{i}] is empty; COLMAP needs a non-empty image name")
         _check_name_chars(name, f"names[{i}]")
     _check_unique_names(names, "names")
-    hw = _image_sizes(image_size_hw, S)
+    hw = image_sizes(image_size_hw, S)
     if (K[:, 0, 1] != 0).any() or (K[:, 1, 0] != 0).any() or (K[:, 2] != [0.0, 0.0, 1.0]).any():
         raise ValueError("intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (PINHOLE has no skew)")
     R = E[:, :, :3]
     _rotation_check(R)
-    pts = _to_numpy(points, "points")
+    pts = to_numpy(points, "points")
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must be [M, 3]; got {tuple(pts.shape)}")
     M = pts.shape[0]
-    col = _to_numpy(colors, "colors")
+    col = to_numpy(colors, "colors")
     if col.shape != (M, 3):
         raise ValueError(f"colors must be [{M}, 3] (one per point); got {tuple(col.shape)}")
     err = np.full(M, -1.0) if errors is None else np.asarray(errors, dtype=np.float64).reshape(-1)
@@ -1080,7 +1078,7 @@ def write_colmap_model(
 
     by_point = np.argsort(p_idx, kind="stable")  # [K]
     track_offsets = np.concatenate([[0], np.cumsum(np.bincount(p_idx, minlength=M))])  # [M + 1]
-    points3d = ColmapPoints3D(np.arange(1, M + 1), pts, _colors_uint8(col, "colors"), err,
+    points3d = ColmapPoints3D(np.arange(1, M + 1), pts, colors_uint8(col, "colors"), err,
                               track_offsets, f_idx[by_point] + 1, point2d_idx[by_point])
     folder = Path(folder)
     _warn_other_files(folder, "bin" if binary else "txt")

@@ -1,4 +1,4 @@
-"""Exports of VGGT predictions: cameras JSON, depth maps, world point clouds; the atomic-write helper.
+"""Exports of VGGT predictions: cameras JSON, depth maps, world point clouds.
 
 Conventions (shared by every writer in :mod:`litevggt.io`):
 
@@ -8,34 +8,32 @@ Conventions (shared by every writer in :mod:`litevggt.io`):
   **pixel centres at integer coordinates** (pixel ``u`` is at ``u``), as VGGT and
   :mod:`litevggt.utils.geometry` use them. Only the COLMAP files shift this by half a pixel
   (see :mod:`litevggt.io.colmap`).
-- Every file is written atomically (:func:`atomic_write`): a crash leaves either the previous file or
-  none, never a truncated file under the final name.
+- Every file is written atomically (:func:`litevggt.io.atomic_write`): a crash leaves either the
+  previous file or none, never a truncated file under the final name.
 - Inputs are numpy arrays; torch tensors on any device are accepted too and copied to numpy
   (duck-typed on ``.detach()`` / ``.cpu()``; float16/bfloat16 become float32).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
 import re
-import uuid
 from pathlib import Path, PurePosixPath
-from typing import IO, Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
 from ..utils.geometry import closed_form_inverse_se3, unproject_depth_map_to_point_map
+from ..validation import check_int
+from ._common import (PathLike, atomic_write, atomic_write_json, check_cameras, check_names, colors_uint8,
+                      image_sizes, to_numpy)
 
 logger = logging.getLogger(__name__)
 
-PathLike = Union[str, os.PathLike]
-
 __all__ = [
-    "atomic_write",
     "unique_stems",
     "write_cameras_json",
     "read_cameras_json",
@@ -49,126 +47,15 @@ _PNG_INVALID = 0
 _PNG_LEVELS = 65534  # number of steps between the first (1) and the last (65535) valid value
 
 
-# ------------------------------------------------------------------------------------------------
-# shared helpers (also used by ply.py and colmap.py)
-# ------------------------------------------------------------------------------------------------
-@contextlib.contextmanager
-def atomic_write(path: PathLike, mode: str = "w", *, fsync: bool = False, encoding: str = "utf-8") -> Iterator[IO]:
-    """Open a temporary file next to ``path``; on a clean exit move it onto ``path`` in one step.
-
-    The temporary file is ``<path>.tmp-<pid>-<random>`` in the same folder (so ``os.replace`` is an
-    atomic rename on the same file system). If the body raises, the temporary file is closed and
-    removed and the exception propagates; an existing file at ``path`` is left untouched.
-
-    An ``OSError`` while opening, writing, flushing or renaming (a full disk: ``ENOSPC``, a read-only
-    folder: ``EACCES`` / ``EROFS``, ...) -- also one raised by ``f.write`` in the body -- is re-raised
-    as ``OSError(errno, "cannot write <path>: <strerror>")`` naming the final path, with the same
-    ``errno`` (so it is still e.g. a ``PermissionError``) and the original error as ``__cause__``;
-    the temporary file is removed first.
-
-    Args:
-        path: final file name; its folder must exist.
-        mode: ``"w"`` (text, UTF-8, ``"\\n"`` line ends on every platform) or ``"wb"``.
-        fsync: flush the data to disk before the rename (slower; only matters for power loss).
-        encoding: text encoding for ``mode="w"``.
-
-    Yields:
-        The open temporary file object.
-    """
-    if mode not in ("w", "wb"):
-        raise ValueError(f"mode must be 'w' or 'wb'; got {mode!r}")
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    kwargs: Dict[str, Any] = {} if mode == "wb" else {"encoding": encoding, "newline": "\n"}
-    try:
-        f = open(tmp, mode.replace("w", "x"), **kwargs)
-    except OSError as e:
-        raise _write_error(path, e) from e
-    try:
-        yield f
-        f.flush()
-        if fsync:
-            os.fsync(f.fileno())
-        f.close()
-        os.replace(tmp, path)
-    except BaseException as e:
-        with contextlib.suppress(OSError):  # closing flushes again, which fails again on a full disk
-            f.close()
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(e, OSError):
-            raise _write_error(path, e) from e
-        raise
-
-
-def _write_error(path: Path, e: OSError) -> OSError:
-    """``OSError(errno, "cannot write <path>: <strerror>")``; ``OSError`` picks the errno's subclass."""
-    if e.errno is None:
-        return OSError(f"cannot write {path}: {e}")
-    return OSError(e.errno, f"cannot write {path}: {e.strerror or os.strerror(e.errno)}")
-
-
-def _to_numpy(x: Any, name: str) -> np.ndarray:
-    """numpy view/copy of an array-like; torch tensors (any device, bf16/fp16 upcast) are duck-typed."""
-    if x is None:
-        raise TypeError(f"{name} must be an array; got None")
-    if hasattr(x, "detach") and hasattr(x, "cpu"):
-        t = x.detach().cpu()
-        if t.is_floating_point() and t.element_size() < 4:
-            t = t.float()
-        return t.numpy()
-    return np.asarray(x)
-
-
-def _check_names(names: Sequence[str], S: int, arg: str = "names") -> List[str]:
-    if isinstance(names, (str, bytes)):
-        raise TypeError(f"{arg} must be a sequence of {S} strings; got a single string {names!r}")
-    names = list(names)
-    if len(names) != S or not all(isinstance(n, str) for n in names):
-        raise ValueError(f"{arg} must be {S} strings (one per frame); got {len(names)} items: {names[:4]!r}...")
-    return names
-
-
 def _squeeze_maps(x: Any, name: str, S: Optional[int] = None) -> np.ndarray:
     """``[S, H, W]`` or ``[S, H, W, 1]`` -> ``[S, H, W]``."""
-    a = _to_numpy(x, name)
+    a = to_numpy(x, name)
     if a.ndim == 4 and a.shape[-1] == 1:
         a = a[..., 0]
     if a.ndim != 3 or (S is not None and a.shape[0] != S):
         want = "[S, H, W] or [S, H, W, 1]" + ("" if S is None else f" with S = {S}")
         raise ValueError(f"{name} must be {want}; got {tuple(a.shape)}")
     return a
-
-
-def _check_cameras(extrinsics: Any, intrinsics: Any, S: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
-    """Validate ``extrinsics [S, 3|4, 4]`` and ``intrinsics [S, 3, 3]``; returns float64 ``[S, 3, 4]``, ``[S, 3, 3]``."""
-    E = _to_numpy(extrinsics, "extrinsics")
-    K = _to_numpy(intrinsics, "intrinsics")
-    if E.ndim != 3 or E.shape[1:] not in ((3, 4), (4, 4)) or (S is not None and E.shape[0] != S):
-        raise ValueError(
-            f"extrinsics must be [S, 3, 4] (or [S, 4, 4]) camera-from-world"
-            f"{'' if S is None else f' with S = {S}'}; got {tuple(E.shape)}"
-        )
-    if K.ndim != 3 or K.shape[1:] != (3, 3) or K.shape[0] != E.shape[0]:
-        raise ValueError(f"intrinsics must be [S, 3, 3] with S = {E.shape[0]}; got {tuple(K.shape)}")
-    E = E[:, :3, :].astype(np.float64)
-    K = K.astype(np.float64)
-    if not (np.isfinite(E).all() and np.isfinite(K).all()):
-        raise ValueError("extrinsics and intrinsics must be finite")
-    return E, K
-
-
-def _image_sizes(image_size_hw: Any, S: int) -> np.ndarray:
-    """``(H, W)`` for all frames or ``[S, 2]`` per frame -> int64 ``[S, 2]`` as ``(H, W)``."""
-    a = np.asarray(image_size_hw)
-    if a.shape == (2,):
-        a = np.broadcast_to(a, (S, 2))
-    if a.shape != (S, 2) or not np.issubdtype(a.dtype, np.number) or not (a > 0).all() or (a != np.round(a)).any():
-        raise ValueError(
-            f"image_size_hw must be (H, W) or [S, 2] per-frame (H, W) positive integers with S = {S}; "
-            f"got {np.asarray(image_size_hw).tolist()!r}"
-        )
-    return a.astype(np.int64)
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -214,7 +101,7 @@ _DOC_KEYS = ("convention", "frames")
 def _json_default(x: Any) -> Any:
     """numpy arrays and scalars (and torch tensors) -> lists / Python numbers for ``json.dumps``."""
     if isinstance(x, np.ndarray) or (hasattr(x, "detach") and hasattr(x, "cpu")):
-        return _to_numpy(x, "value").tolist()
+        return to_numpy(x, "value").tolist()
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, os.PathLike):
@@ -257,10 +144,10 @@ def write_cameras_json(
             standard key; a non-finite float in the extras.
         TypeError: a value that cannot be written as JSON.
     """
-    E, K = _check_cameras(extrinsics, intrinsics)
+    E, K = check_cameras(extrinsics, intrinsics)
     S = E.shape[0]
-    names = _check_names(names, S)
-    hw = _image_sizes(image_size_hw, S)
+    names = check_names(names, S)
+    hw = image_sizes(image_size_hw, S)
     extras = _check_extras(frame_extra, S)
     top = _check_meta(meta)
     cam_from_world = np.zeros((S, 4, 4))
@@ -286,17 +173,14 @@ def write_cameras_json(
         }
         for i in range(S)  # per frame
     ]
-    try:  # serialise before opening the file: a bad value leaves nothing behind
-        text = json.dumps(doc, indent=1, default=_json_default, allow_nan=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:  # atomic_write_json serialises before opening the file: a bad value leaves nothing behind
+        atomic_write_json(path, doc, default=_json_default, allow_nan=False)
     except ValueError as e:
         raise ValueError(f"frame_extra / meta hold a non-finite float, which JSON cannot store: {e}") from None
     except TypeError as e:
         raise TypeError(f"frame_extra / meta hold a value that cannot be written as JSON: {e}") from None
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path, "w") as f:
-        f.write(text)
-        f.write("\n")
     logger.debug("wrote %d cameras to %s", S, path)
 
 
@@ -399,7 +283,7 @@ def write_depth(
     """
     d_all = _squeeze_maps(depth, "depth")
     S = d_all.shape[0]
-    names = _check_names(names, S)
+    names = check_names(names, S)
     c_all = None
     if conf is not None:
         c_all = _squeeze_maps(conf, "conf", S)
@@ -431,9 +315,7 @@ def write_depth(
             "decode": "depth = depth_min + (png - 1) / 65534 * (depth_max - depth_min) where png >= 1; "
             "png == 0 marks pixels whose depth was not finite or <= 0",
         }
-        with atomic_write(root / "depth" / f"{stem}.json", "w") as f:
-            json.dump(meta, f, indent=1)
-            f.write("\n")
+        atomic_write_json(root / "depth" / f"{stem}.json", meta)
         if c_all is not None:
             with atomic_write(root / "conf" / f"{stem}.npy", "wb") as f:
                 np.save(f, c_all[i].astype(np.float32))
@@ -464,40 +346,14 @@ def read_depth_preview(png_path: PathLike) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # point clouds
 # ------------------------------------------------------------------------------------------------
-def _colors_uint8(x: np.ndarray, name: str) -> np.ndarray:
-    """uint8 as is; other integers checked to lie in 0..255; floats in [0, 1] -> round(255 c)."""
-    if x.dtype == np.uint8:
-        return x
-    if np.issubdtype(x.dtype, np.integer):
-        if x.size and (x.min() < 0 or x.max() > 255):
-            raise ValueError(f"{name}: integer colours must lie in 0..255; got range [{x.min()}, {x.max()}]")
-        return x.astype(np.uint8)
-    if np.issubdtype(x.dtype, np.floating):
-        bad = ~np.isfinite(x) | (x < 0) | (x > 1)
-        if bad.any():
-            raise ValueError(
-                f"{name}: float colours must be finite and in [0, 1]; {int(bad.sum())} values are not"
-            )
-        return np.rint(x * 255.0).astype(np.uint8)
-    raise TypeError(f"{name} must be uint8 or float in [0, 1]; got dtype {x.dtype}")
-
-
 def _images_hwc(images: Any, S: int, H: int, W: int) -> np.ndarray:
     """``[S, 3, H, W]`` or ``[S, H, W, 3]`` -> ``[S, H, W, 3]`` (a view, no conversion)."""
-    a = _to_numpy(images, "images")
+    a = to_numpy(images, "images")
     if a.ndim == 4 and a.shape == (S, H, W, 3):
         return a
     if a.ndim == 4 and a.shape == (S, 3, H, W):
         return a.transpose(0, 2, 3, 1)  # [S, H, W, 3]
     raise ValueError(f"images must be [S, 3, H, W] or [S, H, W, 3] with (S, H, W) = {(S, H, W)}; got {tuple(a.shape)}")
-
-
-def _positive_int(x: Any, name: str) -> Optional[int]:
-    if x is None:
-        return None
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < 1:
-        raise ValueError(f"{name} must be a positive integer or None; got {x!r}")
-    return int(x)
 
 
 def _voxel_first(points: np.ndarray, voxel_size: float, priority: Optional[np.ndarray]) -> np.ndarray:
@@ -578,14 +434,14 @@ def points_from_depth(
     """
     d = _squeeze_maps(depth, "depth")
     S, H, W = d.shape
-    E, K = _check_cameras(extrinsics, intrinsics, S)
+    E, K = check_cameras(extrinsics, intrinsics, S)
     if not (0.0 <= float(conf_threshold) < 100.0):
         raise ValueError(f"conf_threshold must be a percentile in [0, 100); got {conf_threshold!r}")
     if conf_threshold > 0 and conf is None:
         raise ValueError("conf_threshold > 0 needs conf")
     if max_points is not None and (isinstance(max_points, bool) or int(max_points) != max_points or max_points < 1):
         raise ValueError(f"max_points must be a positive integer or None; got {max_points!r}")
-    per_frame = _positive_int(max_points_per_frame, "max_points_per_frame")
+    per_frame = check_int(max_points_per_frame, "max_points_per_frame", allow_none=True)
     if voxel_size is not None:
         if (isinstance(voxel_size, (bool, np.bool_)) or not isinstance(voxel_size, (int, float, np.number))
                 or not np.isfinite(voxel_size) or voxel_size <= 0):
@@ -625,6 +481,6 @@ def points_from_depth(
     if images is not None:
         img = _images_hwc(images, S, H, W)  # [S, H, W, 3], possibly a transposed view
         s, v, u = np.unravel_index(idx, (S, H, W))
-        colors = _colors_uint8(img[s, v, u], "images")  # [M, 3]
+        colors = colors_uint8(img[s, v, u], "images")  # [M, 3]
     logger.debug("points_from_depth: kept %d of %d pixels", idx.size, d.size)
     return points, colors

@@ -1,4 +1,5 @@
-"""PLY point clouds: a binary little-endian writer and a small reader (binary and ASCII).
+"""PLY point clouds, through `plyfile <https://github.com/dranjan/python-plyfile>`_: a binary
+little-endian writer (atomic) and a reader (binary and ASCII).
 
 Written layout (one ``vertex`` element, properties in this order)::
 
@@ -12,40 +13,34 @@ Written layout (one ``vertex`` element, properties in this order)::
     end_header
     <M packed records>
 
-The records are one numpy structured array written in a single call. Non-finite points are rejected
-(the caller filters them, e.g. with :func:`litevggt.io.points_from_depth`), so the file never holds NaN.
+The records are one numpy structured array, handed to plyfile in one piece. Non-finite points are
+rejected (the caller filters them, e.g. with :func:`litevggt.io.points_from_depth`), so the file never
+holds NaN.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
-from typing import Any, BinaryIO, List, Optional, Tuple, Union
+from typing import Any, List, Optional, Tuple
 
 import numpy as np
+import plyfile
 
-from .export import _colors_uint8, _to_numpy, atomic_write
+from ._common import PathLike, atomic_write, colors_uint8, to_numpy
 
 logger = logging.getLogger(__name__)
 
-PathLike = Union[str, os.PathLike]
-
 __all__ = ["write_ply", "read_ply", "read_ply_vertices"]
 
-# PLY scalar type names (both spellings of the spec) -> numpy type code without byte order.
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-_FORMATS = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "<"}
-_MAX_HEADER_BYTES = 1 << 20
+# Triangle meshes (a ScanNet reference mesh, ...) have a ``face`` element of 3-index lists after the
+# vertices: telling plyfile the length lets it memory-map the faces instead of parsing them one by one
+# in Python (about 50x faster); a file with other list lengths is read again without the hint.
+_TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}
 
 
 def _check_xyz(x: Any, name: str, M: Optional[int] = None) -> np.ndarray:
-    a = _to_numpy(x, name)
+    a = to_numpy(x, name)
     if a.ndim != 2 or a.shape[1] != 3 or (M is not None and a.shape[0] != M):
         want = "[M, 3]" if M is None else f"[{M}, 3] (one per point)"
         raise ValueError(f"{name} must be {want}; got {tuple(a.shape)}")
@@ -85,10 +80,10 @@ def write_ply(
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     rgb = None
     if colors is not None:
-        c = _to_numpy(colors, "colors")
+        c = to_numpy(colors, "colors")
         if c.shape != (M, 3):
             raise ValueError(f"colors must be [{M}, 3] (one per point); got {tuple(c.shape)}")
-        rgb = _colors_uint8(c, "colors")
+        rgb = colors_uint8(c, "colors")
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
 
     vertex = np.empty(M, dtype=np.dtype(fields))  # packed records, no padding
@@ -104,110 +99,52 @@ def write_ply(
         for j, channel in enumerate(("red", "green", "blue")):
             vertex[channel] = rgb[:, j]
 
-    ply_type = {"<f4": "float", "u1": "uchar"}
-    header = "".join(
-        ["ply\n", "format binary_little_endian 1.0\n", "comment written by litevggt\n", f"element vertex {M}\n"]
-        + [f"property {ply_type[t]} {n}\n" for n, t in fields]
-        + ["end_header\n"]
-    )
+    ply = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<",
+                          comments=["written by litevggt"])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(vertex.data)
+        ply.write(f)
     logger.debug("wrote %d points to %s", M, path)
 
 
 # ------------------------------------------------------------------------------------------------
 # reading
 # ------------------------------------------------------------------------------------------------
-def _read_header(f: BinaryIO, path: Path) -> Tuple[str, List[Tuple[str, int, list]]]:
-    """Parse the header; returns ``(format, [(element, count, [(prop, type or ('list', ct, it))])])``."""
-    if f.readline().strip() != b"ply":
-        raise ValueError(f"{path} is not a PLY file (no 'ply' magic line)")
-    fmt: Optional[str] = None
-    elements: List[Tuple[str, int, list]] = []
-    read = 0
-    while True:
-        raw = f.readline()
-        read += len(raw)
-        if not raw or read > _MAX_HEADER_BYTES:
-            raise ValueError(f"{path}: PLY header has no 'end_header' line")
-        words = raw.decode("ascii", errors="replace").split()
-        if not words or words[0] in ("comment", "obj_info"):
-            continue
-        key = words[0]
-        if key == "end_header":
-            break
-        if key == "format":
-            if len(words) != 3 or words[1] not in _FORMATS:
-                raise ValueError(f"{path}: unsupported PLY format line {raw!r}")
-            fmt = words[1]
-        elif key == "element" and len(words) == 3:
-            elements.append((words[1], int(words[2]), []))
-        elif key == "property" and elements:
-            if words[1] == "list" and len(words) == 5:
-                elements[-1][2].append((words[4], ("list", words[2], words[3])))
-            elif len(words) == 3 and words[1] in _PLY_TYPES:
-                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-            else:
-                raise ValueError(f"{path}: unsupported PLY property line {raw!r}")
-        else:
-            raise ValueError(f"{path}: unexpected PLY header line {raw!r}")
-    if fmt is None:
-        raise ValueError(f"{path}: PLY header has no format line")
-    return fmt, elements
-
-
 def read_ply_vertices(path: PathLike) -> np.ndarray:
     """The ``vertex`` element of a PLY file as a numpy structured array (one field per property).
 
-    Supports ``binary_little_endian``, ``binary_big_endian`` and ``ascii``. The vertex element must
-    have scalar properties only; elements before it must have scalar properties only in binary files
-    (they are skipped); elements after it are ignored.
+    Any PLY file plyfile reads (``binary_little_endian``, ``binary_big_endian``, ``ascii``; other
+    elements, with or without list properties, before or after the vertices). The vertex element must
+    have scalar properties only.
 
     Returns:
-        ``[M]`` structured array in native byte order.
+        ``[M]`` structured array in native byte order (a copy: the file is not kept open).
+
+    Raises:
+        ValueError: not a PLY file, a malformed or truncated one, no ``vertex`` element, or list
+            properties in it.
     """
     path = Path(path)
-    with open(path, "rb") as f:
-        fmt, elements = _read_header(f, path)
-        body = f.read()
-    names = [e[0] for e in elements]
+    try:
+        try:
+            ply = plyfile.PlyData.read(str(path), known_list_len=_TRIANGLE_LISTS)
+        except plyfile.PlyElementParseError as e:
+            if "unexpected list length" not in str(e):
+                raise
+            ply = plyfile.PlyData.read(str(path), mmap=False)  # lists of other lengths: the general path
+    except plyfile.PlyHeaderParseError as e:
+        raise ValueError(f"{path} is not a PLY file, or its header is malformed ({e})") from None
+    except plyfile.PlyParseError as e:
+        raise ValueError(f"{path}: malformed or truncated PLY data ({e})") from None
+    names = [el.name for el in ply.elements]
     if "vertex" not in names:
-        raise ValueError(f"{path}: PLY file has no 'vertex' element")
-    k = names.index("vertex")
-    _, M, props = elements[k]
-    if any(isinstance(t, tuple) for _, t in props):
+        raise ValueError(f"{path}: PLY file has no 'vertex' element (elements: {names})")
+    el = ply["vertex"]
+    if any(isinstance(p, plyfile.PlyListProperty) for p in el.properties):
         raise ValueError(f"{path}: list properties in the vertex element are not supported")
-    order = _FORMATS[fmt]
-    dtype = np.dtype([(n, order + t) for n, t in props])
-
-    if fmt == "ascii":
-        skip = sum(e[1] for e in elements[:k])
-        lines = body.split(b"\n", skip + M)
-        if len(lines) < skip + M:
-            raise ValueError(f"{path}: truncated ASCII PLY: expected {M} vertex lines")
-        values = np.array(b" ".join(lines[skip: skip + M]).split(), dtype=np.float64)  # [M * P]
-        if values.size != M * len(props):
-            raise ValueError(
-                f"{path}: ASCII PLY vertex data has {values.size} numbers; expected {M} x {len(props)}"
-            )
-        values = values.reshape(M, len(props))
-        out = np.empty(M, dtype=dtype.newbyteorder("="))
-        for j, (n, _) in enumerate(props):
-            out[n] = values[:, j]
-        return out
-
-    offset = 0
-    for name, count, eprops in elements[:k]:
-        if any(isinstance(t, tuple) for _, t in eprops):
-            raise ValueError(f"{path}: cannot skip element {name!r} with list properties before 'vertex'")
-        offset += count * np.dtype([(n, order + t) for n, t in eprops]).itemsize
-    if len(body) < offset + M * dtype.itemsize:
-        raise ValueError(f"{path}: truncated binary PLY: {len(body)} data bytes, need {offset + M * dtype.itemsize}")
-    vertex = np.frombuffer(body, dtype=dtype, count=M, offset=offset)
-    return vertex.astype(dtype.newbyteorder("="))
+    data = el.data
+    return np.array(data, dtype=data.dtype.newbyteorder("="))  # native order, and off the memory map
 
 
 def read_ply(path: PathLike) -> Tuple[np.ndarray, Optional[np.ndarray]]:
@@ -227,5 +164,5 @@ def read_ply(path: PathLike) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     points = np.stack([v["x"], v["y"], v["z"]], axis=1)  # [M, 3]
     colors = None
     if all(n in fields for n in ("red", "green", "blue")):
-        colors = _colors_uint8(np.stack([v["red"], v["green"], v["blue"]], axis=1), f"{path} colours")
+        colors = colors_uint8(np.stack([v["red"], v["green"], v["blue"]], axis=1), f"{path} colours")
     return points, colors

@@ -2,7 +2,10 @@
 
 `MergeConfig()` is the paper's method: GA map = 0.7 * norm(grad) + 0.3 * norm(var), the top 10% of
 patch tokens per frame protected, one destination per 2x2 cell in frames >= 1, all first-frame
-tokens destinations, the plan recomputed every 6 global layers (0, 6, 12, 18) and reused in between.
+tokens destinations, the plan recomputed every 6 global layers (0, 6, 12, 18) and reused in between;
+with one change of order that makes every plan constant-size (``protection="anchors_first"``: the
+cell destinations are picked before the protected tokens, so a cell is never left without one).
+``MergeConfig.paper()`` is the paper's order exactly (``protection="protect_first"``).
 
 Layer indices here are *global-attention* layer indices (0 .. depth-1 of the aggregator's global
 blocks), not block indices of the whole aggregator.
@@ -95,7 +98,8 @@ class MergeConfig:
             ``"anchors_first"``: pick every cell's destination first, then protect the top
             ``protect_ratio`` GA tokens among the others; every frame keeps exactly
             ``k + cells`` tokens, known on the host (no padding, no sync; CUDA-graph and
-            compile friendly). Measured to give the same fidelity (README, "Constant-size plans").
+            compile friendly). The default: its fidelity equals the paper's order within noise
+            (README, "Constant-size plans"); ``MergeConfig.paper()`` gives the paper's order.
         frame_window: experiment beyond the paper: a source may only merge into destinations of
             frames within +-window of its own frame, frame 0 always allowed. ``None`` = all frames.
     """
@@ -116,7 +120,7 @@ class MergeConfig:
     match_chunk_size: int | None = None
     frame_window: int | None = None
     matching: str = "cosine"
-    protection: str = "protect_first"
+    protection: str = "anchors_first"
 
     def __post_init__(self) -> None:
         _check(self.method in METHODS,
@@ -226,13 +230,14 @@ class MergeConfig:
     # ------------------------------------------------------------------ presets
     @classmethod
     def paper(cls, **overrides: Any) -> "MergeConfig":
-        """The paper's method (the defaults): plan recomputed at global layers 0, 6, 12, 18."""
-        return cls(**overrides)
+        """The paper's method exactly: protection first, then anchors among the unprotected tokens
+        (plans at global layers 0, 6, 12, 18)."""
+        return cls(**{"protection": "protect_first", **overrides})
 
     @classmethod
     def official(cls, **overrides: Any) -> "MergeConfig":
-        """As the official code: plan recomputed at global layers 0, 6, 15, 20."""
-        return cls(**{"recompute_layers": (0, 6, 15, 20), **overrides})
+        """As the official code: plan recomputed at global layers 0, 6, 15, 20, protection first."""
+        return cls(**{"recompute_layers": (0, 6, 15, 20), "protection": "protect_first", **overrides})
 
     @classmethod
     def every_layer(cls, **overrides: Any) -> "MergeConfig":
@@ -257,7 +262,7 @@ class MergeConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "MergeConfig":
-        presets = {"paper": cls.paper, "official": cls.official, "every_layer": cls.every_layer,
+        presets = {"default": cls, "paper": cls.paper, "official": cls.official, "every_layer": cls.every_layer,
                    "once": cls.once, "naive": cls.naive, "none": cls.none}
         if name not in presets:
             raise ValueError(f"unknown merge preset {name!r}; expected one of {sorted(presets)}")

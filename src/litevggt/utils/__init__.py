@@ -13,12 +13,12 @@ from .geometry import (
 from .images import (
     IMAGE_EXTENSIONS,
     PreprocessInfo,
+    is_image_file,
     list_images,
     load_and_preprocess_images,
-    load_and_preprocess_images_with_info,
     load_image,
+    natural_key,
     preprocess_images,
-    preprocess_images_with_info,
 )
 
 __all__ = [
@@ -32,10 +32,10 @@ __all__ = [
     "unproject_depth_map_to_point_map",
     "IMAGE_EXTENSIONS",
     "PreprocessInfo",
+    "is_image_file",
     "list_images",
     "load_and_preprocess_images",
-    "load_and_preprocess_images_with_info",
     "load_image",
+    "natural_key",
     "preprocess_images",
-    "preprocess_images_with_info",
 ]

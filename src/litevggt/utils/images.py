@@ -3,9 +3,11 @@
 - :func:`load_image` decodes one file into ``uint8 [H, W, 3]`` RGB, with EXIF orientation applied,
   alpha composited onto white, grayscale expanded and 16-bit scaled to 8-bit.
 - :func:`preprocess_images` turns images of any size into ``[N, 3, H, W]`` float32 in [0, 1] with
-  H and W multiples of the patch size ("crop" or "pad" mode), optionally with per-image
-  :class:`PreprocessInfo` that maps processed pixels back to the original image.
-- :func:`list_images` expands a folder, a glob pattern or a text file of paths.
+  H and W multiples of the patch size ("crop" or "pad" mode), with ``return_info=True`` also the
+  per-image :class:`PreprocessInfo` that maps processed pixels back to the original image;
+  :func:`load_and_preprocess_images` does the same from image files.
+- :func:`list_images` expands a folder, a glob pattern or a text file of paths; :func:`natural_key`
+  is its sort order and :data:`IMAGE_EXTENSIONS` the files it takes (the evaluation readers use both).
 
 Differences from upstream ``vggt.utils.load_fn`` (which uses PIL):
 
@@ -48,12 +50,12 @@ _RESAMPLE = ("antialias", "cv2")
 __all__ = [
     "IMAGE_EXTENSIONS",
     "PreprocessInfo",
+    "is_image_file",
     "load_image",
     "list_images",
+    "natural_key",
     "preprocess_images",
-    "preprocess_images_with_info",
     "load_and_preprocess_images",
-    "load_and_preprocess_images_with_info",
 ]
 
 
@@ -233,14 +235,16 @@ def load_image(path: PathLike) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # listing
 # ------------------------------------------------------------------------------------------------
-def _natural_key(text: str) -> Tuple:
-    """Sort key in which digit runs compare as numbers: "img2" < "img10"."""
+def natural_key(text: str) -> Tuple:
+    """Sort key in which digit runs compare as numbers and letters ignore case: "img2" < "IMG3" < "img10"
+    (names equal but for case keep a fixed order: the plain string breaks the tie)."""
     parts = re.split(r"(\d+)", text)
     return tuple(int(p) if i % 2 else p.casefold() for i, p in enumerate(parts)), text
 
 
-def _is_image(path: Path) -> bool:
-    return path.suffix.lower() in IMAGE_EXTENSIONS
+def is_image_file(path: PathLike) -> bool:
+    """Whether ``path`` has one of :data:`IMAGE_EXTENSIONS` (any case); the file itself is not opened."""
+    return Path(path).suffix.lower() in IMAGE_EXTENSIONS
 
 
 def _warn_skipped(source: str, skipped: List[Path]) -> None:
@@ -283,12 +287,12 @@ def list_images(source: PathLike) -> List[Path]:
     if path.is_dir():
         children = list(path.iterdir())
         entries = [p for p in children if p.is_file()]
-        broken = sorted((p for p in children if p.is_symlink() and not p.exists()), key=lambda p: _natural_key(p.name))
+        broken = sorted((p for p in children if p.is_symlink() and not p.exists()), key=lambda p: natural_key(p.name))
         if broken:  # dangling links and symlink loops: not silently ignored
             logger.warning("list_images(%r): skipped %d link(s) that lead to no file (dangling or a symlink loop): %s",
                            text, len(broken), ", ".join(p.name for p in broken[:10]))
-        images = sorted((p for p in entries if _is_image(p)), key=lambda p: _natural_key(p.name))
-        _warn_skipped(text, sorted((p for p in entries if not _is_image(p)), key=lambda p: _natural_key(p.name)))
+        images = sorted((p for p in entries if is_image_file(p)), key=lambda p: natural_key(p.name))
+        _warn_skipped(text, sorted((p for p in entries if not is_image_file(p)), key=lambda p: natural_key(p.name)))
         if not images:
             raise ValueError(
                 f"source {text!r} is a folder with no image files (expected extensions {sorted(IMAGE_EXTENSIONS)})"
@@ -296,7 +300,7 @@ def list_images(source: PathLike) -> List[Path]:
         return images
 
     if path.is_file():
-        if _is_image(path):
+        if is_image_file(path):
             return [path]
         try:
             lines = path.read_text(encoding="utf-8").splitlines()
@@ -323,8 +327,8 @@ def list_images(source: PathLike) -> List[Path]:
 
     if any(ch in text for ch in "*?["):
         matches = [Path(p) for p in glob.glob(os.path.expanduser(text), recursive=True) if os.path.isfile(p)]
-        images = sorted((p for p in matches if _is_image(p)), key=lambda p: _natural_key(str(p)))
-        _warn_skipped(text, sorted((p for p in matches if not _is_image(p)), key=lambda p: _natural_key(str(p))))
+        images = sorted((p for p in matches if is_image_file(p)), key=lambda p: natural_key(str(p)))
+        _warn_skipped(text, sorted((p for p in matches if not is_image_file(p)), key=lambda p: natural_key(str(p))))
         if not images:
             raise ValueError(f"source {text!r} is a glob pattern that matches no image files")
         return images
@@ -510,14 +514,16 @@ def _assemble(items: List[Tuple[torch.Tensor, dict]], mode: str) -> Tuple[torch.
     return out, infos
 
 
-def preprocess_images_with_info(
+def preprocess_images(
     images: Sequence[ImageLike],
     mode: str = "crop",
     target_size: int = 518,
     patch_size: int = 14,
     resample: str = "antialias",
-) -> Tuple[torch.Tensor, List[PreprocessInfo]]:
-    """Resize images for VGGT (SPEC 9.1) and report how each was mapped.
+    *,
+    return_info: bool = False,
+) -> Union[torch.Tensor, Tuple[torch.Tensor, List[PreprocessInfo]]]:
+    """Resize images for VGGT (SPEC 9.1); with ``return_info``, also report how each was mapped.
 
     - ``"crop"``: width -> ``target_size``, height -> ``round(h * target / w / patch) * patch``
       (Python ``round``, halves to even; at least one patch); if that height exceeds
@@ -537,10 +543,11 @@ def preprocess_images_with_info(
         target_size: output width (crop) or side (pad); a multiple of ``patch_size``.
         patch_size: the model's patch size.
         resample: ``"antialias"`` (default, PIL-like) or ``"cv2"`` (``cv2.INTER_CUBIC``).
+        return_info: also return one :class:`PreprocessInfo` per image.
 
     Returns:
-        ``(images [N, 3, H, W] float32 in [0, 1] on the CPU, infos)`` with one
-        :class:`PreprocessInfo` per image.
+        ``images [N, 3, H, W]`` float32 in [0, 1] on the CPU; with ``return_info``,
+        ``(images, infos)``.
     """
     _check_sizes(mode, target_size, patch_size, resample)
     if isinstance(images, (np.ndarray, torch.Tensor)) or not isinstance(images, Sequence):
@@ -550,20 +557,9 @@ def preprocess_images_with_info(
         )
     if len(images) == 0:
         raise ValueError("images must contain at least one image; got an empty sequence")
-
-    return _assemble([_process_one(_as_hwc(image, n), mode, target_size, patch_size, resample)
-                      for n, image in enumerate(images)], mode)
-
-
-def preprocess_images(
-    images: Sequence[ImageLike],
-    mode: str = "crop",
-    target_size: int = 518,
-    patch_size: int = 14,
-    resample: str = "antialias",
-) -> torch.Tensor:
-    """Like :func:`preprocess_images_with_info` but returns only ``[N, 3, H, W]`` float32 in [0, 1]."""
-    return preprocess_images_with_info(images, mode, target_size, patch_size, resample)[0]
+    out, infos = _assemble([_process_one(_as_hwc(image, n), mode, target_size, patch_size, resample)
+                            for n, image in enumerate(images)], mode)
+    return (out, infos) if return_info else out
 
 
 def _check_paths(image_path_list: Sequence[PathLike]) -> List[str]:
@@ -578,39 +574,26 @@ def _check_paths(image_path_list: Sequence[PathLike]) -> List[str]:
     return paths
 
 
-def load_and_preprocess_images_with_info(
-    image_path_list: Sequence[PathLike],
-    mode: str = "crop",
-    target_size: int = 518,
-    patch_size: int = 14,
-    resample: str = "antialias",
-) -> Tuple[torch.Tensor, List[PreprocessInfo]]:
-    """:func:`load_image` on each path, then :func:`preprocess_images_with_info`.
-
-    Args:
-        image_path_list: image file paths (see :func:`list_images`).
-        mode, target_size, patch_size, resample: as in :func:`preprocess_images_with_info`.
-
-    Returns:
-        ``(images [N, 3, H, W] float32 in [0, 1], infos)``.
-    """
-    _check_sizes(mode, target_size, patch_size, resample)
-    paths = _check_paths(image_path_list)
-    # Each image is resized right after decoding, so only one full-resolution image is held at a time.
-    return _assemble([_process_one(load_image(p), mode, target_size, patch_size, resample) for p in paths], mode)
-
-
 def load_and_preprocess_images(
     image_path_list: Sequence[PathLike],
     mode: str = "crop",
     target_size: int = 518,
     patch_size: int = 14,
     resample: str = "antialias",
-) -> torch.Tensor:
-    """Load and preprocess images for VGGT (SPEC 9.1): ``[N, 3, H, W]`` float32 in [0, 1], no batch dim.
+    *,
+    return_info: bool = False,
+) -> Union[torch.Tensor, Tuple[torch.Tensor, List[PreprocessInfo]]]:
+    """:func:`load_image` on each path, then :func:`preprocess_images` (SPEC 9.1): no batch dimension.
 
     Args:
         image_path_list: image file paths (see :func:`list_images`).
-        mode, target_size, patch_size, resample: as in :func:`preprocess_images_with_info`.
+        mode, target_size, patch_size, resample, return_info: as in :func:`preprocess_images`.
+
+    Returns:
+        ``images [N, 3, H, W]`` float32 in [0, 1]; with ``return_info``, ``(images, infos)``.
     """
-    return load_and_preprocess_images_with_info(image_path_list, mode, target_size, patch_size, resample)[0]
+    _check_sizes(mode, target_size, patch_size, resample)
+    paths = _check_paths(image_path_list)
+    # Each image is resized right after decoding, so only one full-resolution image is held at a time.
+    out, infos = _assemble([_process_one(load_image(p), mode, target_size, patch_size, resample) for p in paths], mode)
+    return (out, infos) if return_info else out
