@@ -15,3 +15,17 @@ __all__ = [
     "DenseLossConfig",
     "normalize_camera_extrinsics_and_points_batch",
 ]
+
+# The training loop (``litevggt train``): configuration, schedule, data, trainer, checkpoints.
+from .config import ColorJitterConfig, DataConfig, OptimConfig, SourceConfig, TrainConfig
+from .data import BatchPlan, DynamicBatchSampler, TrainDataset
+from .distributed import run_local_group
+from .schedule import WarmupCosine
+from .state import ResumeError, latest_checkpoint, load_trained
+from .trainer import OutputExists, Trainer, TrainingDiverged, TrainResult
+
+__all__ += [
+    "TrainConfig", "OptimConfig", "DataConfig", "SourceConfig", "ColorJitterConfig", "WarmupCosine",
+    "TrainDataset", "DynamicBatchSampler", "BatchPlan", "Trainer", "TrainResult", "TrainingDiverged",
+    "OutputExists", "ResumeError", "latest_checkpoint", "load_trained", "run_local_group",
+]
