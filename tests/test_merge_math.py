@@ -243,7 +243,7 @@ def test_partition_matches_brute_force(grid, stride):
     Hp, Wp = grid
     B, S, T = 2, 3 if Hp * Wp < 200 else 2, 5
     scores = _distinct_scores(B, S, Hp, Wp, seed=Hp * Wp)
-    cfg = MergeConfig(anchor_stride=stride, protect_ratio=0.2)
+    cfg = MergeConfig.paper(anchor_stride=stride, protect_ratio=0.2)  # the paper's order (brute force below)
     part = build_partition(scores, T, cfg)
     assert torch.equal(part.role, _reference_roles(scores, T, cfg))
     P = T + Hp * Wp
@@ -283,7 +283,7 @@ def test_fully_protected_cell_has_no_destination_and_count_formula():
     B, S, T, Hp, Wp = 2, 3, 5, 5, 7
     scores = _distinct_scores(B, S, Hp, Wp, seed=4)
     scores[1, 2, 0:2, 0:2] += 10.0  # item 1, frame 2: the top-4 tokens fill cell (0, 0)
-    cfg = MergeConfig(protect_ratio=0.12)  # k = floor(0.12 * 35) = 4
+    cfg = MergeConfig.paper(protect_ratio=0.12)  # k = floor(0.12 * 35) = 4; protection first
     assert cfg.num_protected(35) == 4
     part = build_partition(scores, T, cfg)
     role = part.role.view(B, S, T + Hp * Wp)[:, :, T:].view(B, S, Hp, Wp)
@@ -384,7 +384,7 @@ def test_frame_window_is_respected():
 
 # ---------------------------------------------------------------------------------------- merge / unmerge
 def _plan(B=2, S=3, T=5, Hp=5, Wp=7, C=8, cfg=None, dtype=torch.float64):
-    cfg = cfg or MergeConfig(protect_ratio=0.12)  # k = 4 on a 5x7 grid
+    cfg = cfg or MergeConfig.paper(protect_ratio=0.12)  # k = 4 on a 5x7 grid; the paper's order (padding)
     scores = _distinct_scores(B, S, Hp, Wp)
     scores[:, :, -1] -= 1.0  # keep the partial cells (last row / column) unprotected ...
     scores[:, :, :, -1] -= 1.0
@@ -427,16 +427,18 @@ def test_assign_is_a_valid_cover_and_merge_is_the_slot_mean():
                                                                        dtype=torch.float64))
 
 
-def test_batch_equals_items_one_by_one():
+@pytest.mark.parametrize("protection", ["protect_first", "anchors_first"])
+def test_batch_equals_items_one_by_one(protection):
     B, S, T, Hp, Wp, C = 3, 3, 5, 5, 7, 8
     N = S * (T + Hp * Wp)
-    cfg = MergeConfig(match_chunk_size=5)
+    cfg = MergeConfig(match_chunk_size=5, protection=protection)
     scores = _distinct_scores(B, S, Hp, Wp)
     scores[1, 2, 0:2, 0:2] += 10.0  # item 1 has a smaller K
     metric = _metric(B, N, C)
     x = torch.randn(B, N, C, dtype=torch.float64)
     plan = match(build_partition(scores, T, cfg), metric, cfg)
-    assert len(set(plan.kept_len.tolist())) == 2
+    # the paper's order: the fully protected cell of item 1 lowers its K (padding); anchors first: one K
+    assert len(set(plan.kept_len.tolist())) == (2 if protection == "protect_first" else 1)
     ym, yu = merge(plan, x), unmerge(plan, merge(plan, x))
     for b in range(B):
         one = match(build_partition(scores[b:b + 1], T, cfg), metric[b:b + 1], cfg)

@@ -1,6 +1,9 @@
-"""FP8 (litevggt.quant): the recipe and delayed scaling, the emulated E4M3 Linear and its error bound,
+"""FP8 (litevggt.quant): the recipe, current and delayed scaling, the emulated E4M3 Linear (against a
+hand-written E4M3 reference) and its error bound, determinism (images A, B, A on every backend),
 the scope (aggregator only), the switch and its errors, the torch._scaled_mm path, and the
 Transformer-Engine wiring (against a stub here; against TE itself where it is installed on a GPU).
+The GPU backends are compared with the emulate backend layer by layer, on the same inputs
+(`layerwise_vs_emulate`, `LAYER_TOL`).
 
 Error bounds (u = 2**-4, the unit roundoff of E4M3; derivation in litevggt/quant/emulate.py):
 - one Linear, componentwise: |y_q - y| <= |W| e_x + e_W (|x| + e_x), e_x = u|x| + 2**-10/s_x (likewise W),
@@ -16,6 +19,7 @@ import contextlib
 import copy
 import dataclasses
 import enum
+import functools
 import importlib.machinery
 import logging
 import sys
@@ -29,10 +33,11 @@ from torch import nn
 import litevggt
 from litevggt import MergeConfig, VGGT
 from litevggt.quant import (
-    EmulatedFP8Linear, FP8Recipe, ScaledMMFP8Linear, ScalingState, apply_fp8, available_backends, cast_to_fp8,
-    fake_quantize, fp8_backend, remove_fp8, resolve_backend, target_layers,
+    CurrentScaling, EmulatedFP8Linear, FP8Recipe, ScaledMMFP8Linear, ScalingState, apply_fp8, available_backends,
+    cast_to_fp8, current_scale, fake_quantize, fp8_backend, remove_fp8, resolve_backend, target_layers,
 )
 from litevggt.quant import te as te_backend
+from litevggt.quant.base import ORIGINAL_ATTR
 
 KEYS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 U = 2.0 ** -4
@@ -40,6 +45,23 @@ LINEAR_BOUND = 2 * U + U * U
 MODEL_BOUND = 0.25
 CUDA_FP8 = torch.cuda.is_available() and torch.cuda.get_device_capability() >= (8, 9)
 NO_CUDA_FP8 = "needs a CUDA GPU with compute capability >= 8.9 (FP8 tensor cores)"
+DELAYED = FP8Recipe(scaling="delayed")
+# Tolerance of one FP8 Linear of a GPU backend against the emulate backend on the very same input
+# (relative L2 over the layer's output; `layerwise_vs_emulate`). Both quantize to the same FP8
+# operands (same amax, same float32 scale, same round-to-nearest-even cast), so they differ only in
+# how the GEMM accumulates. Per layer of the tiny model (K = 64 and 256), measured on CPU:
+#   FP32 accumulation in another order (torch._scaled_mm, use_fast_accum=False):          <= 3e-7
+#   a pessimistic model of Hopper's fast accumulation (TE's forward-GEMM default; its accumulator
+#   keeps about 14 bits, DeepSeek-V3 technical report, "Increasing Accumulation Precision"):
+#   13 bits, truncated after each of the K additions:                                     <= 1.8e-3
+#   wrong paths: E5M2 >= 7.5e-2; the input scale off by x0.7 (stale or mis-computed) >= 3.3e-2;
+#   no FP8 rounding at all >= 3.3e-2.
+# LAYER_TOL = 1e-2 sits 5x above the worst accumulation model and 3x below the nearest wrong path;
+# test_layer_tolerance_separates_accumulation_noise_from_wrong_fp8 re-measures all of this on CPU.
+# (The model's *outputs* cannot be compared as tightly: a last-bit difference in one layer flips
+# FP8 roundings in the next, and the flips cascade; float64 instead of float32 accumulation alone
+# moves the tiny model's pose_enc by 3.6% and depth by 0.5% relative L2, the size of FP8's own error.)
+LAYER_TOL = 1e-2
 
 
 def outputs(model, images):
@@ -62,17 +84,54 @@ def images():
     return torch.rand(1, 2, 3, 56, 56, generator=g)
 
 
+def images_a_b(device="cpu"):
+    """Two different inputs, A and B (B: more frames, another size, brighter: other amaxes everywhere)."""
+    g = torch.Generator().manual_seed(5)
+    a = torch.rand(1, 2, 3, 56, 56, generator=g)
+    b = torch.rand(1, 3, 3, 56, 70, generator=g) ** 0.25
+    return a.to(device), b.to(device)
+
+
+def run_a_b_a(model, a, b):
+    with torch.no_grad():
+        first = outputs(model, a)
+        outputs(model, b)
+        again = outputs(model, a)
+    return first, again
+
+
 # ------------------------------------------------------------------------------------ recipe
 def test_recipe_defaults_and_validation():
     r = FP8Recipe()
-    assert (r.format, r.margin, r.amax_history_len, r.amax_compute_algo) == ("E4M3", 0, 80, "max")
+    assert (r.format, r.scaling, r.margin, r.amax_history_len, r.amax_compute_algo) == ("E4M3", "current", 0, 80, "max")
     assert r.fp8_max == 448.0 and r.dtype == torch.float8_e4m3fn and r.unit_roundoff == U
+    assert r.describe() == "E4M3, current scaling"
+    assert DELAYED.describe() == "E4M3, delayed scaling (amax history 80, max)"
     with pytest.raises(dataclasses.FrozenInstanceError):
         r.margin = 1  # type: ignore[misc]
     for bad, match in [(dict(format="E5M2"), "format"), (dict(margin=-1), "margin"),
-                       (dict(amax_history_len=0), "amax_history_len"), (dict(amax_compute_algo="mean"), "amax_compute_algo")]:
+                       (dict(scaling="dynamic"), "scaling must be one of"),
+                       (dict(margin=2), "margin applies to delayed scaling only"),
+                       (dict(amax_history_len=0), "amax_history_len"),
+                       (dict(amax_compute_algo="mean"), "amax_compute_algo")]:
         with pytest.raises(ValueError, match=match):
             FP8Recipe(**bad)
+    assert FP8Recipe(scaling="delayed", margin=2).margin == 2
+
+
+def test_current_scale_follows_te_rules():
+    r = FP8Recipe()
+    amax = torch.tensor([2.0, 3.0, 0.0, float("inf"), float("nan"), 1e-45])
+    s = torch.stack([current_scale(a, r) for a in amax])
+    f32max = torch.finfo(torch.float32).max
+    assert s.tolist() == [224.0, torch.tensor(448.0 / 3.0, dtype=torch.float32).item(), 1.0, 1.0, 1.0, f32max]
+    # one correctly rounded float32 division, as TE does (448 * (1/amax) differs in the last bit)
+    a = torch.rand(4096, generator=torch.Generator().manual_seed(0)) * 10 + 1e-3
+    want = (torch.full_like(a.double(), 448) / a.double()).float()  # float64 quotient, rounded once more: exact
+    assert torch.equal(torch.stack([current_scale(x, r) for x in a]), want)
+    c = CurrentScaling(r)
+    assert c.scale_for(4.0).item() == 112.0 and c.scale_for(8.0).item() == 56.0  # no memory between calls
+    assert dict(c.state_dict()) == {} and not list(c.buffers())
 
 
 def test_history_rolls_newest_first_and_drops_the_oldest():
@@ -88,7 +147,7 @@ def test_history_rolls_newest_first_and_drops_the_oldest():
 
 
 def test_scale_most_recent_and_margin():
-    s = ScalingState(FP8Recipe(amax_compute_algo="most_recent", margin=2))
+    s = ScalingState(FP8Recipe(scaling="delayed", amax_compute_algo="most_recent", margin=2))
     s.update(8.0)
     s.update(2.0)
     assert s.scale.item() == pytest.approx(448 / 2 / 4)
@@ -101,7 +160,7 @@ def test_zero_amax_keeps_scale():
     s.update(4.0)
     s.update(0.0)  # recorded, but the max over the history is still 4
     assert s.scale.item() == pytest.approx(112.0) and s.amax_history[:2].tolist() == [0.0, 4.0]
-    r = ScalingState(FP8Recipe(amax_compute_algo="most_recent"))
+    r = ScalingState(FP8Recipe(scaling="delayed", amax_compute_algo="most_recent"))
     r.update(4.0)
     r.update(0.0)
     assert r.scale.item() == pytest.approx(112.0)  # most recent amax 0: previous scale kept
@@ -156,7 +215,7 @@ def test_linear_error_within_the_e4m3_bound():
     q = EmulatedFP8Linear(copy.deepcopy(lin))
     y = q(x)
     W = lin.weight.detach()
-    s_x, s_w = 448 / x.abs().max(), 448 / W.abs().max()  # first call: scales from the tensors' own amax
+    s_x, s_w = 448 / x.abs().max(), 448 / W.abs().max()  # current scaling: from the tensors' own amax
     e_x = U * x.abs() + 2.0 ** -10 / s_x
     e_w = U * W.abs() + 2.0 ** -10 / s_w
     bound = e_x @ W.abs().T + (x.abs() + e_x) @ e_w.T  # [4, 33, 192]
@@ -171,6 +230,52 @@ def test_linear_error_within_the_e4m3_bound():
     assert torch.allclose(y, manual, rtol=1e-6, atol=1e-6)
 
 
+def e4m3_reference(v: torch.Tensor) -> torch.Tensor:
+    """Round float64 values to the E4M3 grid by hand (no torch float8): saturate at +-448, 3 mantissa
+    bits, exponents down to -6, subnormal spacing 2**-9, ties to even, signs (and -0) kept."""
+    v = v.double().clamp(-448.0, 448.0)
+    a = v.abs()
+    _, e = torch.frexp(a)  # a = m * 2**e with m in [0.5, 1): the leading bit is 2**(e - 1)
+    step = torch.ldexp(torch.ones_like(a), (e - 1).clamp(min=-6) - 3)  # [...] grid spacing at a
+    return torch.copysign((torch.round(a / step) * step).clamp(max=448.0), v)  # torch.round: half to even
+
+
+def reference_fake_quantize(x: torch.Tensor) -> torch.Tensor:
+    """Current scaling and E4M3 quantize-dequantize of one float32 tensor, written out independently."""
+    amax = float(x.abs().max())
+    s = torch.tensor(448.0 / amax if amax > 0 else 1.0, dtype=torch.float32)  # float32(448 / amax), one rounding
+    q = e4m3_reference((x * s).double())  # the float32 product x * s, then the E4M3 rounding
+    inv = torch.tensor(1.0 / float(s), dtype=torch.float32)
+    return q.float() * inv
+
+
+def test_e4m3_reference_grid():
+    vals = torch.tensor([0.0, -0.0, 1.0, 1.0625, 1.1875, -1.1875, 2.0 ** -6, 2.0 ** -9, 1.5 * 2.0 ** -9,
+                         2.0 ** -10, 0.75 * 2.0 ** -9, 240.0, 464.0, 447.0, 1000.0, -1000.0, 3.3])
+    want = [0.0, -0.0, 1.0, 1.0, 1.25, -1.25, 2.0 ** -6, 2.0 ** -9, 2.0 ** -8,
+            0.0, 2.0 ** -9, 240.0, 448.0, 448.0, 448.0, -448.0, 3.25]
+    got = e4m3_reference(vals)
+    assert got.tolist() == want and torch.signbit(got[1])
+
+
+@pytest.mark.parametrize("case", ["unit_scale_ties", "random_scale"])
+def test_emulate_equals_a_hand_written_e4m3_reference(case):
+    # the emulate side of every GPU comparison: one Linear, bit for bit against the reference
+    g = torch.Generator().manual_seed(6)
+    lin = _linear(g, 64, 48)
+    x = torch.randn(3, 11, 64, generator=g) * torch.exp(3 * torch.randn(3, 11, 64, generator=g))
+    if case == "unit_scale_ties":  # amax 448: scale exactly 1, so exact ties and subnormals reach the cast
+        ties = torch.tensor([448.0, 1.0625, 1.1875, -3.125, 1.5 * 2.0 ** -9, 2.0 ** -10, -0.0, 0.0, 2.0 ** -12])
+        x = x.clamp(-400, 400)
+        x.view(-1)[: ties.numel()] = ties
+    with torch.no_grad():
+        lin.weight.view(-1)[:4] = torch.tensor([0.0, 1e-9, -1e-9, 2.0 ** -20])  # below the weight's E4M3 range
+        y = EmulatedFP8Linear(lin)(x)
+        want = F.linear(reference_fake_quantize(x), reference_fake_quantize(lin.weight), lin.bias)
+    assert torch.equal(y, want), (y - want).abs().max()
+    assert not torch.equal(y, lin(x))  # the rounding really happened
+
+
 def test_linear_shares_parameters_and_keeps_keys():
     lin = nn.Linear(16, 32)
     q = EmulatedFP8Linear(lin)
@@ -182,7 +287,7 @@ def test_linear_shares_parameters_and_keeps_keys():
 
 def test_repeated_forwards_update_the_amax_history():
     g = torch.Generator().manual_seed(1)
-    q = EmulatedFP8Linear(_linear(g, 16, 32))
+    q = EmulatedFP8Linear(_linear(g, 16, 32), DELAYED)
     xs = [torch.randn(5, 16, generator=g) * s for s in (1.0, 3.0, 0.5)]
     for x in xs:
         q(x)
@@ -271,12 +376,53 @@ def test_works_with_token_merging(model):
     apply_fp8(model, "emulate")
     out = outputs(model, images)
     qkv = model.aggregator.global_blocks[1].attn.qkv
-    assert isinstance(qkv, EmulatedFP8Linear) and qkv.input_scaling.steps == 1
+    assert isinstance(qkv, EmulatedFP8Linear) and isinstance(qkv.input_scaling, CurrentScaling)
     assert model.aggregator.last_merge_stats is not None and model.aggregator.last_merge_stats.plan_layers == [0]
     for k in KEYS:
         assert torch.isfinite(out[k]).all() and 0 < rel(out[k], merged_ref[k]) <= MODEL_BOUND
     remove_fp8(model)
     litevggt.unpatch(model)
+
+
+# ------------------------------------------------------------------------------------ determinism
+@pytest.mark.parametrize("backend", ["emulate", "torch", "te"])
+def test_inference_is_deterministic_a_b_a(model, backend):
+    # issue 11: with delayed scaling, A's outputs depended on what ran before (B). The torch backend's
+    # module is also checked on CPU, one layer (test_scaled_mm_linear_matches_emulation_on_cpu).
+    device = "cpu" if backend == "emulate" else "cuda"
+    reason = available_backends(device)[backend]
+    if reason is not None:
+        pytest.skip(f"fp8={backend!r} cannot run here: {reason}")
+    if backend == "te":
+        te_backend._classes.cache_clear()
+    model = model.to(device)
+    assert apply_fp8(model, backend) == backend
+    first, again = run_a_b_a(model, *images_a_b(device))
+    for k in KEYS:
+        assert torch.equal(first[k], again[k]), (k, (first[k] - again[k]).abs().max().item())
+
+
+def test_delayed_scaling_when_selected_remembers_history(model):
+    a, b = images_a_b()
+    fresh = copy.deepcopy(model)
+    assert apply_fp8(model, "emulate", DELAYED) == "emulate"
+    first, again = run_a_b_a(model, a, b)
+    assert any(not torch.equal(first[k], again[k]) for k in KEYS)  # B's amaxes changed A's scales
+    apply_fp8(fresh, "emulate")  # current scaling
+    now = outputs(fresh, a)
+    assert all(torch.equal(first[k], now[k]) for k in KEYS)  # a delayed first call scales like current scaling
+    # the third call scaled each input with the history of the two calls before it, not with its own amax
+    layers = [m for m in model.modules() if isinstance(m, EmulatedFP8Linear)]
+    assert all(isinstance(m.input_scaling, ScalingState) and m.input_scaling.steps == 3 for m in layers)
+    first_layer = model.aggregator.patch_embed.blocks[0].attn.qkv.input_scaling.amax_history
+    assert first_layer[0] == first_layer[2] != first_layer[1]  # its input is A, B, A itself
+    influenced = 0
+    for m in layers:
+        h = m.input_scaling.amax_history  # [80]: A, B, A newest first
+        assert (h[:3] > 0).all() and (h[3:] == 0).all()
+        used = torch.full((), 448.0) / torch.maximum(h[1], h[2])  # the scale the third call quantized A with
+        influenced += bool(used != torch.full((), 448.0) / h[0])
+    assert influenced > len(layers) // 2
 
 
 # ------------------------------------------------------------------------------------ the switch
@@ -341,18 +487,123 @@ def _cpu_scaled_mm_works() -> bool:
 
 
 @pytest.mark.skipif(not _cpu_scaled_mm_works(), reason="this torch build has no CPU torch._scaled_mm for float8")
-def test_scaled_mm_linear_matches_emulation_on_cpu():
+@pytest.mark.parametrize("recipe", [FP8Recipe(), DELAYED], ids=["current", "delayed"])
+def test_scaled_mm_linear_matches_emulation_on_cpu(recipe):
     # apply_fp8(fp8="torch") insists on CUDA >= 8.9; the module itself runs wherever _scaled_mm does
     g = torch.Generator().manual_seed(4)
     lin = _linear(g, 64, 256)
     x = torch.randn(2, 7, 64, generator=g)
-    emu, mm = EmulatedFP8Linear(copy.deepcopy(lin)), ScaledMMFP8Linear(copy.deepcopy(lin))
+    emu, mm = EmulatedFP8Linear(copy.deepcopy(lin), recipe), ScaledMMFP8Linear(copy.deepcopy(lin), recipe)
     with torch.no_grad():
-        for scale in (1.0, 2.0):  # second call: delayed scaling from the history
+        for scale in (1.0, 2.0):  # second call: delayed scaling from the history, or current again
             a, b = emu(x * scale), mm(x * scale)
             assert b.shape == (2, 7, 256) and b.dtype == torch.float32
             assert torch.allclose(a, b, rtol=1e-5, atol=1e-5), (a - b).abs().max()
-    assert torch.equal(emu.input_scaling.amax_history, mm.input_scaling.amax_history)
+    if recipe.scaling == "delayed":
+        assert torch.equal(emu.input_scaling.amax_history, mm.input_scaling.amax_history)
+    with torch.no_grad():  # x, then 3x, then x again: the same output only with current scaling
+        first = mm(x)
+        mm(3 * x)
+        assert torch.equal(mm(x), first) == (recipe.scaling == "current")
+
+
+# ------------------------------------------------------------------------------------ GPU backends against emulate
+def layerwise_vs_emulate(model, images) -> dict[str, float]:
+    """Run `model` (FP8 applied, current scaling) once; for every FP8 Linear of any backend, the relative
+    L2 distance between its output and the emulate backend's on the very same input and weights. The
+    emulate side runs in float64: the same FP8 operands, no accumulation error of its own."""
+    seen = []
+
+    def hook(mod, args, out, name):
+        seen.append((name, mod, args[0].detach(), out.detach()))
+
+    fp8_linears = [(n, m) for n, m in model.named_modules()  # TE's fused LayerNormMLP (no .weight) left out
+                   if ORIGINAL_ATTR in m.__dict__ and isinstance(getattr(m, "weight", None), torch.Tensor)]
+    handles = [m.register_forward_hook(functools.partial(hook, name=n)) for n, m in fp8_linears]
+    try:
+        with torch.no_grad():
+            model(images)
+    finally:
+        for h in handles:
+            h.remove()
+    out = {}
+    for name, m, x, y in seen:
+        b = m.bias if isinstance(m.bias, torch.Tensor) and m.bias.numel() else None  # TE: empty when absent
+        lin = nn.Linear(m.in_features, m.out_features, bias=b is not None, dtype=torch.float64, device=x.device)
+        with torch.no_grad():
+            lin.weight.copy_(m.weight)
+            if b is not None:
+                lin.bias.copy_(b)
+            want = EmulatedFP8Linear(lin)(x.double())
+        out[name] = rel(y, want)
+    return out
+
+
+def _e4m3_operands(layer, x):
+    """(x [M, K], W [N, K]) as float64 E4M3 values (unscaled), and 1 / (s_x s_w), as the FP8 GEMM sees them."""
+    s_x, s_w = layer.scales(x)
+    x2 = x.reshape(-1, x.shape[-1])  # [M, K]
+    return (cast_to_fp8(x2, s_x, layer.recipe).double(), cast_to_fp8(layer.weight, s_w, layer.recipe).double(),
+            s_x.double().reciprocal() * s_w.double().reciprocal())
+
+
+class _Accumulate13Bits(EmulatedFP8Linear):
+    """The E4M3 GEMM with a 13-bit accumulator that truncates after each of the K additions (a pessimistic
+    model of Hopper's fast accumulation)."""
+
+    def forward(self, x):
+        qx, qw, inv = _e4m3_operands(self, x)
+        keep = torch.tensor(-(1 << (52 - 13)), dtype=torch.int64)  # sign, exponent and the top 13 mantissa bits
+        acc = torch.zeros(qx.shape[0], qw.shape[0], dtype=torch.float64)  # [M, N]
+        for k in range(qx.shape[1]):
+            acc = ((acc + qx[:, k:k + 1] * qw[:, k]).view(torch.int64) & keep).view(torch.float64)  # truncated
+        y = (acc * inv).float() + self.bias
+        return y.reshape(*x.shape[:-1], -1)
+
+
+class _E5M2(EmulatedFP8Linear):
+    """The wrong format: E5M2 (current scaling to its own maximum, 57344)."""
+
+    def forward(self, x):
+        def fq(t):
+            s = torch.full((), 57344.0) / t.detach().abs().amax()
+            return (t * s).clamp(-57344, 57344).to(torch.float8_e5m2).float() / s
+        return F.linear(fq(x), fq(self.weight), self.bias)
+
+
+class _StaleInputScale(EmulatedFP8Linear):
+    """The right format with a wrong input scale (0.7x the current one, as a stale history could give)."""
+
+    def forward(self, x):
+        s_x, s_w = self.scales(x)
+        x_q = fake_quantize(x, s_x * 0.7, self.recipe)
+        return F.linear(x_q, fake_quantize(self.weight, s_w, self.recipe), self.bias)
+
+
+class _NoRounding(EmulatedFP8Linear):
+    def forward(self, x):
+        return F.linear(x, self.weight, self.bias)
+
+
+def test_layer_tolerance_separates_accumulation_noise_from_wrong_fp8(model, images):
+    # what the GPU tests below rely on, checked here: LAYER_TOL admits the emulate backend itself and a
+    # pessimistic accumulator, and rejects every wrong FP8 path by a margin
+    apply_fp8(model, "emulate")
+    n_layers = len(target_layers(model))
+    layers = [m for m in model.modules() if type(m) is EmulatedFP8Linear]
+    found = {}
+    for fake in (EmulatedFP8Linear, _Accumulate13Bits, _E5M2, _StaleInputScale, _NoRounding):
+        for m in layers:
+            m.__class__ = fake
+        rels = layerwise_vs_emulate(model, images)
+        assert len(rels) == n_layers
+        found[fake.__name__] = (min(rels.values()), max(rels.values()))
+    for m in layers:
+        m.__class__ = EmulatedFP8Linear
+    assert found["EmulatedFP8Linear"][1] <= 1e-6, found  # float32 against float64 accumulation
+    assert found["_Accumulate13Bits"][1] <= LAYER_TOL / 3, found
+    for wrong in ("_E5M2", "_StaleInputScale", "_NoRounding"):
+        assert found[wrong][0] >= 2 * LAYER_TOL, (wrong, found)
 
 
 @pytest.mark.skipif(not CUDA_FP8, reason=NO_CUDA_FP8)
@@ -360,13 +611,13 @@ def test_torch_backend_on_gpu(model, images):
     model = model.cuda()
     images = images.cuda()
     ref = outputs(model, images)
-    emu = copy.deepcopy(model)
-    assert apply_fp8(model, "torch") == "torch" and apply_fp8(emu, "emulate") == "emulate"
+    assert apply_fp8(model, "torch") == "torch"
     assert resolve_backend("auto", "cuda") in ("te", "torch")
-    out, out_emu = outputs(model, images), outputs(emu, images)
-    for k in KEYS:
-        assert 0 < rel(out[k], ref[k]) <= MODEL_BOUND
-        assert rel(out[k], out_emu[k]) <= 1e-2  # same rounding; only the accumulation order differs
+    rels = layerwise_vs_emulate(model, images)  # every layer, on the same inputs as emulate: see LAYER_TOL
+    assert len(rels) == len(target_layers(model)) and max(rels.values()) <= LAYER_TOL, rels
+    out = outputs(model, images)
+    for k in KEYS:  # smoke only: model outputs cannot be compared tightly (see LAYER_TOL)
+        assert torch.isfinite(out[k]).all() and 0 < rel(out[k], ref[k]) <= MODEL_BOUND, k
     with torch.autocast("cuda", dtype=torch.bfloat16):
         tokens, _ = model.aggregator(images)
     assert all(t is None or torch.isfinite(t).all() for t in tokens)
@@ -375,9 +626,10 @@ def test_torch_backend_on_gpu(model, images):
 # ------------------------------------------------------------------------------------ Transformer Engine
 class _StubTE:
     """Just enough of Transformer Engine's documented API (te.Linear, te.LayerNormMLP, fp8_autocast,
-    DelayedScaling, Format) to run our wiring on CPU. It checks our code, not TE."""
+    DelayedScaling, Float8CurrentScaling (left out with ``current=False``, as in TE 1.x), Format) to run
+    our wiring on CPU. It checks our code, not TE."""
 
-    def __init__(self) -> None:
+    def __init__(self, current: bool = True) -> None:
         self.depth = 0
         self.recipes: list = []
         self.inside = self.outside = 0
@@ -393,6 +645,10 @@ class _StubTE:
             fp8_format: Format = Format.HYBRID
             amax_history_len: int = 1024
             amax_compute_algo: str = "max"
+
+        @dataclasses.dataclass
+        class Float8CurrentScaling:
+            fp8_format: Format = Format.HYBRID
 
         class Linear(nn.Linear):
             def __init__(self, in_features, out_features, bias=True, params_dtype=None, device=None):
@@ -442,23 +698,28 @@ class _StubTE:
             m.__dict__.update(attrs)
             return m
 
-        recipe = module("transformer_engine.common.recipe", Format=Format, DelayedScaling=DelayedScaling)
+        recipe = module("transformer_engine.common.recipe", Format=Format, DelayedScaling=DelayedScaling,
+                        **({"Float8CurrentScaling": Float8CurrentScaling} if current else {}))
         common = module("transformer_engine.common", recipe=recipe)
         pytorch = module("transformer_engine.pytorch", Linear=Linear, LayerNormMLP=LayerNormMLP,
                          fp8_autocast=fp8_autocast)
         root = module("transformer_engine", pytorch=pytorch, common=common)
         self.modules = {m.__name__: m for m in (root, pytorch, common, recipe)}
         self.Linear, self.LayerNormMLP, self.Format = Linear, LayerNormMLP, Format
+        self.DelayedScaling, self.Float8CurrentScaling = DelayedScaling, Float8CurrentScaling
 
 
-@pytest.fixture()
-def stub_te(monkeypatch):
-    stub = _StubTE()
+def _install_stub(monkeypatch, stub):
     for name, mod in stub.modules.items():
         monkeypatch.setitem(sys.modules, name, mod)
     monkeypatch.setattr(te_backend, "device_reason", lambda device: None)  # pretend the CPU is an FP8 GPU
     te_backend._classes.cache_clear()
-    yield stub
+    return stub
+
+
+@pytest.fixture()
+def stub_te(monkeypatch):
+    yield _install_stub(monkeypatch, _StubTE())
     te_backend._classes.cache_clear()
 
 
@@ -478,8 +739,7 @@ def test_te_wiring_against_a_stub(model, images, stub_te):
     out = outputs(model, images)
     assert stub_te.outside == 0 and stub_te.inside == len(names)  # every TE GEMM ran under fp8_autocast
     assert stub_te.depth == 0 and len(stub_te.recipes) == 1  # entered once per aggregator forward, left again
-    r = stub_te.recipes[0]
-    assert (r.fp8_format, r.amax_history_len, r.amax_compute_algo, r.margin) == (stub_te.Format.E4M3, 80, "max", 0)
+    assert stub_te.recipes[0] == stub_te.Float8CurrentScaling(fp8_format=stub_te.Format.E4M3)  # current scaling
     for k in KEYS:  # the stub computes exactly; padding rows must not leak into the outputs
         assert torch.allclose(out[k], ref[k], rtol=1e-5, atol=1e-5), k
     remove_fp8(model)
@@ -487,6 +747,26 @@ def test_te_wiring_against_a_stub(model, images, stub_te):
     assert not model.aggregator._forward_pre_hooks and not model.aggregator._forward_hooks
     assert all(torch.equal(a, b) for a, b in zip(outputs(model, images).values(), ref.values()))
     assert not any(k.startswith("_litevggt_fp8") for m in model.modules() for k in m.__dict__)
+
+
+def test_te_delayed_recipe_and_old_te_against_stubs(model, images, stub_te, monkeypatch):
+    assert apply_fp8(model, "te", DELAYED) == "te"
+    outputs(model, images)
+    r = stub_te.recipes[-1]
+    assert type(r) is stub_te.DelayedScaling
+    assert (r.fp8_format, r.amax_history_len, r.amax_compute_algo, r.margin) == (stub_te.Format.E4M3, 80, "max", 0)
+    remove_fp8(model)
+    old = _install_stub(monkeypatch, _StubTE(current=False))  # TE 1.x: no Float8CurrentScaling
+    keys = list(model.state_dict())
+    with pytest.raises(ImportError, match=r"Float8CurrentScaling.*pass recipe=FP8Recipe\(scaling='delayed'\)"):
+        apply_fp8(model, "te")
+    assert fp8_backend(model) == "off" and list(model.state_dict()) == keys  # untouched
+    assert type(model.aggregator.frame_blocks[0].attn.qkv) is nn.Linear
+    assert apply_fp8(model, "te", DELAYED) == "te"  # delayed scaling still works there
+    outputs(model, images)
+    assert type(old.recipes[-1]) is old.DelayedScaling
+    remove_fp8(model)
+    te_backend._classes.cache_clear()
 
 
 def test_te_layernorm_mlp_fusion_against_a_stub(model, images, stub_te, caplog):
@@ -519,9 +799,11 @@ def test_te_backend_on_gpu(model, images):
     ref = outputs(model, images)
     weights = {n: p.detach().clone() for n, p in model.named_parameters()}
     assert apply_fp8(model, "te") == "te"
-    outputs(model, images)  # TE's first forward quantizes with scale 1 (empty history); the second is calibrated
+    # current scaling: calibrated from the first call on; every layer against emulate, see LAYER_TOL
+    rels = layerwise_vs_emulate(model, images)
+    assert len(rels) == len(target_layers(model)) and max(rels.values()) <= LAYER_TOL, rels
     out = outputs(model, images)
-    for k in KEYS:
+    for k in KEYS:  # smoke only: model outputs cannot be compared tightly (see LAYER_TOL)
         assert torch.isfinite(out[k]).all() and 0 < rel(out[k], ref[k]) <= MODEL_BOUND, k
     remove_fp8(model)
     assert all(torch.equal(p, weights[n]) for n, p in model.named_parameters())  # values copied back exactly

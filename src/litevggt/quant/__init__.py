@@ -5,7 +5,7 @@ blocks' attention (``attn.qkv``, ``attn.proj``) and MLP (``mlp.fc1``, ``mlp.fc2`
 ``aggregator.patch_embed.blocks``, ``aggregator.frame_blocks`` and ``aggregator.global_blocks``
 is replaced; the heads (camera trunk included), norms, patch embedding and tokens are untouched.
 
-Backends (one recipe for all, `FP8Recipe`: E4M3, delayed scaling, amax history 80, amax "max"):
+Backends (one recipe for all, `FP8Recipe`; by default E4M3 with per-tensor *current* scaling):
 
 * ``"te"``: Transformer Engine ``te.Linear`` (optionally ``te.LayerNormMLP``) under ``fp8_autocast``
   (CUDA, compute capability >= 8.9, ``pip install 'litevggt[fp8]'``); see :mod:`.te`.
@@ -14,10 +14,19 @@ Backends (one recipe for all, `FP8Recipe`: E4M3, delayed scaling, amax history 8
 * ``"off"``: nothing (removes an earlier FP8 patch).
 * ``"auto"``: te, else torch, else off on CUDA; off on any other device (logged).
 
+Scaling. By default every backend uses current scaling (TE's ``Float8CurrentScaling``): each
+tensor's scale is ``448 / amax`` of that tensor, computed on every call, so inference is
+deterministic: the same images give the same outputs bit for bit whatever ran before, and the
+emulate backend casts to the same FP8 operands as the torch and te backends (same amax, same
+float32 scale, same round-to-nearest-even cast); only their GEMMs' accumulation differs. Delayed
+scaling (TE's ``DelayedScaling``: an amax history of 80 forwards, "max", as in the paper) stays
+available for training: ``apply_fp8(model, backend, FP8Recipe(scaling="delayed"))``; its outputs
+then depend on the calls before (the history), and TE's first call quantizes with scale 1.
+
 The emulate and torch backends keep the state-dict keys (the new modules own the original
-``weight``/``bias`` Parameters; amax histories are non-persistent buffers), so checkpoints load
-strictly before and after. The TE backend adds TE's ``_extra_state`` entries (and renames the MLP
-keys when fusing). Apply FP8 after loading the weights.
+``weight``/``bias`` Parameters; delayed scaling's amax histories are non-persistent buffers), so
+checkpoints load strictly before and after. The TE backend adds TE's ``_extra_state`` entries
+(and renames the MLP keys when fusing). Apply FP8 after loading the weights.
 
 `apply_fp8` is idempotent (it first removes an earlier patch) and `remove_fp8` restores the
 original modules, holding the same Parameters (emulate, torch) or the TE values copied back (te).
@@ -33,8 +42,9 @@ from torch import nn
 
 from . import te as te_backend
 from . import torch_fp8
-from .emulate import EmulatedFP8Linear, FP8LinearBase
-from .recipe import FP8Recipe, ScalingState, amax_of, cast_to_fp8, fake_quantize
+from .base import ORIGINAL_ATTR, FP8LinearBase
+from .emulate import EmulatedFP8Linear
+from .recipe import CurrentScaling, FP8Recipe, ScalingState, amax_of, cast_to_fp8, current_scale, fake_quantize
 from .torch_fp8 import ScaledMMFP8Linear
 
 logger = logging.getLogger(__name__)
@@ -43,14 +53,14 @@ BACKENDS = ("te", "torch", "emulate", "off")
 FP8_CHOICES = ("auto",) + BACKENDS
 DEFAULT_LAYERS = ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
 BLOCK_GROUPS = ("patch_embed.blocks", "frame_blocks", "global_blocks")
-_ORIGINAL = "_litevggt_fp8_original"
 _STATE = "_litevggt_fp8"
 _HOOKS = "_litevggt_fp8_hooks"
 
 __all__ = [
-    "FP8Recipe", "ScalingState", "EmulatedFP8Linear", "ScaledMMFP8Linear", "FP8LinearBase",
+    "FP8Recipe", "CurrentScaling", "ScalingState", "EmulatedFP8Linear", "ScaledMMFP8Linear", "FP8LinearBase",
     "apply_fp8", "remove_fp8", "fp8_backend", "available_backends", "resolve_backend", "target_layers",
-    "find_aggregator", "amax_of", "cast_to_fp8", "fake_quantize", "BACKENDS", "FP8_CHOICES", "DEFAULT_LAYERS",
+    "find_aggregator", "amax_of", "cast_to_fp8", "current_scale", "fake_quantize", "BACKENDS", "FP8_CHOICES",
+    "DEFAULT_LAYERS",
 ]
 
 
@@ -167,7 +177,9 @@ def apply_fp8(model: nn.Module, fp8: str = "auto", recipe: FP8Recipe | None = No
     Args:
         model: a VGGT / LiteVGGT (or an aggregator), with its weights already loaded.
         fp8: "auto" | "te" | "torch" | "emulate" | "off" (see `resolve_backend`).
-        recipe: the FP8 recipe (`FP8Recipe()`: E4M3, amax history 80, "max").
+        recipe: the FP8 recipe, the same for every backend. ``FP8Recipe()`` (the default): E4M3 with
+            current scaling, deterministic. ``FP8Recipe(scaling="delayed")``: TE's delayed scaling
+            (amax history 80, "max"), for training; outputs then depend on earlier calls.
         layers: which Linear layers of each block (all four by default; the official LiteVGGT fork
             keeps ``attn.proj`` in high precision, ``layers=("attn.qkv", "mlp.fc1", "mlp.fc2")``).
         fuse_layernorm_mlp: te only: norm2 + MLP as one te.LayerNormMLP where the GELU is tanh.
@@ -178,6 +190,7 @@ def apply_fp8(model: nn.Module, fp8: str = "auto", recipe: FP8Recipe | None = No
     layers = _check_layers(layers)
     agg = find_aggregator(model)
     backend = resolve_backend(fp8, _device(agg))
+    te_recipe = te_backend.to_te_recipe(recipe) if backend == "te" else None  # may raise: model untouched
     remove_fp8(model)
     if backend == "off":
         logger.info("FP8: off (fp8=%r); the aggregator runs in its original precision", fp8)
@@ -218,11 +231,10 @@ def apply_fp8(model: nn.Module, fp8: str = "auto", recipe: FP8Recipe | None = No
             setattr(parent, attr, new)
             done += 1
     if backend == "te":
-        agg.__dict__[_HOOKS] = te_backend.add_autocast(agg, recipe)
+        agg.__dict__[_HOOKS] = te_backend.add_autocast(agg, te_recipe)
     agg.__dict__[_STATE] = backend
-    logger.info("FP8 backend %r: %d Linear layers%s of the aggregator quantized (%s, amax history %d, %s); "
-                "heads untouched", backend, done, f" and {fused} LayerNormMLP" if fused else "",
-                recipe.format, recipe.amax_history_len, recipe.amax_compute_algo)
+    logger.info("FP8 backend %r: %d Linear layers%s of the aggregator quantized (%s); heads untouched",
+                backend, done, f" and {fused} LayerNormMLP" if fused else "", recipe.describe())
     if skipped:
         logger.warning("FP8 %s: %d layers kept in high precision: %s", backend, len(skipped),
                        ", ".join(skipped[:6]) + (" ..." if len(skipped) > 6 else ""))
@@ -235,7 +247,7 @@ def remove_fp8(model: nn.Module) -> nn.Module:
     for h in agg.__dict__.pop(_HOOKS, []):
         h.remove()
     replaced = [(n, m) for n, m in agg.named_modules()
-                if _ORIGINAL in m.__dict__ and callable(getattr(m, "restore_into", None))]
+                if ORIGINAL_ATTR in m.__dict__ and callable(getattr(m, "restore_into", None))]
     for name, m in replaced:
         parent_name, _, attr = name.rpartition(".")
         m.restore_into(agg.get_submodule(parent_name) if parent_name else agg, attr)

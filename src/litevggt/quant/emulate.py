@@ -5,13 +5,16 @@
     x_q = cast_e4m3(clamp(x * s_x, +-448)) / s_x,   W_q = cast_e4m3(clamp(W * s_W, +-448)) / s_W
     y   = x_q @ W_q^T + b          (in x's precision; the bias is not quantized)
 
-with per-tensor scales s_x, s_W from one `ScalingState` each (the recipe's delayed scaling). It
-reproduces the rounding of an FP8 GEMM with FP32 accumulation, not its speed.
+with per-tensor scales s_x, s_W from the recipe: by default current scaling, s = 448 / amax of the
+tensor itself on every call (so the output depends on x alone); with ``FP8Recipe(scaling="delayed")``
+from an amax history (see :mod:`.recipe`). It reproduces the rounding of an FP8 GEMM with FP32
+accumulation, not its speed: the FP8 operands are bit for bit those the torch and te backends
+multiply (same amax, same float32 scale, same round-to-nearest-even cast).
 
 Error bound of one Linear (derived; checked in tests/test_quant.py). With u = 2**-4 the unit
-roundoff of E4M3 and no saturation (true on the first call, whose scale comes from the tensor's
-own amax), every cast obeys |x_q - x| <= e_x := u|x| + t_x with t_x = 2**-10 / s_x (half the
-subnormal spacing 2**-9, for values that land below the smallest normal 2**-6), likewise for W. Then
+roundoff of E4M3 and no saturation (always true with current scaling, whose scale comes from the
+tensor's own amax), every cast obeys |x_q - x| <= e_x := u|x| + t_x with t_x = 2**-10 / s_x (half
+the subnormal spacing 2**-9, for values that land below the smallest normal 2**-6), likewise for W. Then
 
     |y_q - y| = |W (x_q - x) + (W_q - W) x_q|
              <= |W| e_x + e_W (|x| + e_x)                                  (componentwise)
@@ -22,59 +25,9 @@ so the error of each output, relative to sum_j |W_ij x_j|, is at most 2u + u**2 
 
 from __future__ import annotations
 
-import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
-from .recipe import FP8Recipe, ScalingState, amax_of, fake_quantize
-
-_ORIGINAL = "_litevggt_fp8_original"
-
-
-class FP8LinearBase(nn.Linear):
-    """Shared part of the emulate and torch backends: takes over an ``nn.Linear``'s own Parameters.
-
-    State-dict keys stay ``weight`` / ``bias``; the two `ScalingState` submodules hold only
-    non-persistent buffers. The replaced module is remembered (not registered) for `restore`.
-
-    Args:
-        linear: the module to replace (its Parameters are shared, not copied).
-        recipe: the FP8 recipe (E4M3, history 80, "max" by default).
-    """
-
-    backend = "?"
-
-    def __init__(self, linear: nn.Linear, recipe: FP8Recipe | None = None) -> None:
-        if not isinstance(linear, nn.Linear):
-            raise TypeError(f"linear must be an nn.Linear; got {type(linear).__name__}")
-        nn.Module.__init__(self)  # no new weight: the Parameters below are the original ones
-        self.in_features, self.out_features = linear.in_features, linear.out_features
-        self.weight = linear.weight
-        self.register_parameter("bias", linear.bias)
-        self.recipe = recipe or FP8Recipe()
-        dev = linear.weight.device
-        self.input_scaling = ScalingState(self.recipe, device=dev)
-        self.weight_scaling = ScalingState(self.recipe, device=dev)
-        self.__dict__[_ORIGINAL] = linear
-
-    def restore(self) -> nn.Module:
-        """The original module, holding this module's current Parameters."""
-        lin: nn.Linear = self.__dict__[_ORIGINAL]
-        lin.weight = self.weight
-        lin.register_parameter("bias", self.bias)
-        return lin
-
-    def restore_into(self, parent: nn.Module, attr: str) -> None:
-        """Put the original module back at ``parent.<attr>``."""
-        setattr(parent, attr, self.restore())
-
-    def emulated(self, x: Tensor) -> Tensor:
-        """x [..., in] -> [..., out] with fake-quantized input and weight (see the module docstring)."""
-        s_x = self.input_scaling.scale_for(amax_of(x))
-        s_w = self.weight_scaling.scale_for(amax_of(self.weight))
-        return F.linear(fake_quantize(x, s_x, self.recipe), fake_quantize(self.weight, s_w, self.recipe), self.bias)
-
-    def extra_repr(self) -> str:
-        return f"{super().extra_repr()}, fp8={self.backend}, format={self.recipe.format}"
+from .base import FP8LinearBase
 
 
 class EmulatedFP8Linear(FP8LinearBase):

@@ -8,9 +8,12 @@ Transformer Engine is imported lazily, only inside these functions. What `apply`
   at ``mlp`` (``norm2`` turns into an Identity), as the paper describes, but only where the MLP's
   GELU is the tanh approximation (TE's "gelu" is tanh; with an exact-erf GELU the block keeps
   ``te.Linear`` layers so that FP8 is the only numerical change);
-* the aggregator runs under ``fp8_autocast(enabled=True, fp8_recipe=DelayedScaling(E4M3, amax
-  history 80, "max"))``, entered by a forward pre-hook and left by an always-called forward hook,
-  so it composes with token merging (which swaps the aggregator's class) and adds no state.
+* the aggregator runs under TE's ``fp8_autocast`` with the recipe's TE counterpart (`to_te_recipe`):
+  ``Float8CurrentScaling(fp8_format=E4M3)`` by default (per-tensor scales from the tensor being cast,
+  so the outputs depend on the inputs alone), or with ``FP8Recipe(scaling="delayed")``
+  ``DelayedScaling(E4M3, amax history 80, "max")`` (TE's own first-call behaviour: scale 1 until an
+  amax has been recorded). The autocast is entered by a forward pre-hook and left by an always-called
+  forward hook, so it composes with token merging (which swaps the aggregator's class) and adds no state.
 
 TE's FP8 GEMM needs a row count divisible by 8 (``B*S*P`` rarely is: P = 1 + 4 + h*w). The TE
 modules here pad the flattened rows to a multiple of 16 by repeating the last row, which leaves
@@ -22,6 +25,7 @@ The original modules are kept on the meta device (no memory) and rebuilt by `res
 from __future__ import annotations
 
 import functools
+import importlib.metadata
 import importlib.util
 import logging
 from typing import Any
@@ -29,13 +33,12 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .base import ORIGINAL_ATTR, cuda_fp8_reason
 from .recipe import FP8Recipe
 
 logger = logging.getLogger(__name__)
 
 INSTALL_HINT = "pip install 'litevggt[fp8]'"
-MIN_CAPABILITY = (8, 9)
-_ORIGINAL = "_litevggt_fp8_original"
 CTX_ATTR = "_litevggt_fp8_te_ctx"
 _NORM_ATTR = "_litevggt_fp8_norm_attr"
 
@@ -58,16 +61,7 @@ def is_installed() -> bool:
 
 def device_reason(device: torch.device | str) -> str | None:
     """Why `device` cannot run TE FP8 (not a CUDA device, no CUDA, compute capability < 8.9), or None."""
-    device = torch.device(device)
-    if device.type != "cuda":
-        return f"Transformer Engine FP8 needs a CUDA device; the model is on {device.type}"
-    if not torch.cuda.is_available():
-        return "CUDA is not available (torch.cuda.is_available() is False)"
-    cap = tuple(torch.cuda.get_device_capability(device))
-    if cap < MIN_CAPABILITY:
-        return (f"FP8 needs GPU compute capability >= {MIN_CAPABILITY[0]}.{MIN_CAPABILITY[1]} (Ada / Hopper or "
-                f"newer); {torch.cuda.get_device_name(device)} has {cap[0]}.{cap[1]}")
-    return None
+    return cuda_fp8_reason(device, "Transformer Engine FP8 GEMMs")
 
 
 def support_reason(te: Any) -> str | None:
@@ -110,11 +104,35 @@ def _fp8_support_check(te: Any) -> tuple[bool, str] | None:
 
 
 def to_te_recipe(recipe: FP8Recipe) -> Any:
-    """`FP8Recipe` -> ``DelayedScaling(fp8_format=Format.E4M3, amax_history_len=80, amax_compute_algo="max")``."""
+    """`FP8Recipe` -> TE's recipe: ``Float8CurrentScaling(fp8_format=Format.E4M3)`` (current scaling), or
+    ``DelayedScaling(fp8_format=Format.E4M3, amax_history_len=80, amax_compute_algo="max", margin=0)``.
+
+    TE's current scaling follows ``NVTE_FP8_CURRENT_SCALING_POWER_2_SCALES``: leave it unset (or 0), or
+    TE rounds its scales down to powers of two and no longer matches the emulate and torch backends.
+
+    Raises:
+        ImportError: current scaling with a Transformer Engine that has no ``Float8CurrentScaling``
+            (it came with the 2.x series; older ones have delayed scaling only).
+    """
     _, te_recipe = import_te()
-    return te_recipe.DelayedScaling(margin=recipe.margin, fp8_format=getattr(te_recipe.Format, recipe.format),
-                                    amax_history_len=recipe.amax_history_len,
-                                    amax_compute_algo=recipe.amax_compute_algo)
+    fmt = getattr(te_recipe.Format, recipe.format)
+    if recipe.scaling == "delayed":
+        return te_recipe.DelayedScaling(margin=recipe.margin, fp8_format=fmt, amax_history_len=recipe.amax_history_len,
+                                        amax_compute_algo=recipe.amax_compute_algo)
+    current = getattr(te_recipe, "Float8CurrentScaling", None)
+    if current is None:
+        raise ImportError(f"FP8Recipe(scaling='current') with fp8='te' needs Transformer Engine's Float8CurrentScaling "
+                          f"recipe (TE 2.x); transformer_engine {_te_version()} has only delayed scaling: "
+                          f"pip install -U 'litevggt[fp8]', or pass recipe=FP8Recipe(scaling='delayed') (outputs then "
+                          "depend on earlier calls), or use fp8='torch'")
+    return current(fp8_format=fmt)
+
+
+def _te_version() -> str:
+    try:
+        return importlib.metadata.version("transformer_engine")
+    except Exception:  # not installed as a distribution (a source tree on the path, a stub)
+        return "(version unknown)"
 
 
 def fp8_autocast(te: Any, te_recipe: Any) -> Any:
@@ -173,7 +191,7 @@ def _te_bias(m: nn.Module) -> Tensor | None:
 
 def _restore(te_mod: nn.Module, values: dict[str, Tensor | None]) -> nn.Module:
     """Materialise the original (meta) module again and copy `values` (name in the original -> tensor) in."""
-    orig: nn.Module = te_mod.__dict__[_ORIGINAL]
+    orig: nn.Module = te_mod.__dict__[ORIGINAL_ATTR]
     ref = next(v for v in values.values() if v is not None)
     orig.to_empty(device=ref.device)
     with torch.no_grad():
@@ -206,7 +224,7 @@ def make_linear(linear: nn.Linear) -> nn.Module:
         if has_bias:
             m.bias.copy_(linear.bias)
     m.weight.requires_grad_(w.requires_grad)
-    m.__dict__[_ORIGINAL] = _to_meta(linear)
+    m.__dict__[ORIGINAL_ATTR] = _to_meta(linear)
     return m
 
 
@@ -235,14 +253,14 @@ def make_layernorm_mlp(norm: nn.LayerNorm, mlp: nn.Module, norm_attr: str = "nor
     with torch.no_grad():
         for name, v in pairs.items():
             getattr(m, name).copy_(v)
-    m.__dict__[_ORIGINAL] = (_to_meta(norm), _to_meta(mlp))
+    m.__dict__[ORIGINAL_ATTR] = (_to_meta(norm), _to_meta(mlp))
     m.__dict__[_NORM_ATTR] = norm_attr
     return m
 
 
 def restore_layernorm_mlp(m: nn.Module) -> tuple[nn.Module, nn.Module]:
     """(norm2, mlp) rebuilt from a fused module made by `make_layernorm_mlp`."""
-    norm, mlp = m.__dict__[_ORIGINAL]
+    norm, mlp = m.__dict__[ORIGINAL_ATTR]
     dev = m.fc1_weight.device
     norm.to_empty(device=dev)
     mlp.to_empty(device=dev)
@@ -270,9 +288,8 @@ def _exit(module: nn.Module, args: Any, output: Any) -> None:
         stack.pop().__exit__(None, None, None)
 
 
-def add_autocast(agg: nn.Module, recipe: FP8Recipe) -> list[Any]:
-    """Run `agg`'s forward under TE fp8_autocast; returns the hook handles."""
-    te_recipe = to_te_recipe(recipe)
+def add_autocast(agg: nn.Module, te_recipe: Any) -> list[Any]:
+    """Run `agg`'s forward under TE fp8_autocast with `te_recipe` (from `to_te_recipe`); returns the hook handles."""
     pre = agg.register_forward_pre_hook(functools.partial(_enter, te_recipe))
     post = agg.register_forward_hook(_exit, always_call=True)
     return [pre, post]

@@ -1,7 +1,8 @@
 """``fp8="torch"``: real FP8 GEMMs with ``torch._scaled_mm`` (CUDA, compute capability >= 8.9).
 
 `ScaledMMFP8Linear` replaces one ``nn.Linear``. Its forward (inference) does, with the same
-per-tensor delayed scaling as the emulate backend:
+per-tensor scaling as the emulate backend (current scaling by default, delayed where the recipe
+says so; see :mod:`.recipe`):
 
     x_fp8 = cast_e4m3(clamp(x * s_x)),  W_fp8 = cast_e4m3(clamp(W * s_W))       # [M, K], [N, K]
     y = _scaled_mm(x_fp8, W_fp8.t(), scale_a=1/s_x, scale_b=1/s_W, out_dtype) + b
@@ -26,31 +27,20 @@ import logging
 import torch
 from torch import Tensor, nn
 
-from .emulate import FP8LinearBase
-from .recipe import amax_of, cast_to_fp8
+from .base import FP8LinearBase, cuda_fp8_reason
+from .recipe import cast_to_fp8
 
 logger = logging.getLogger(__name__)
 
-MIN_CAPABILITY = (8, 9)
 _OUT_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 _warned_grad = False
 
 
 def unavailable_reason(device: torch.device | str) -> str | None:
     """None when ``fp8="torch"`` can run on `device`, else why not."""
-    device = torch.device(device)
     if not hasattr(torch, "_scaled_mm") or not hasattr(torch, "float8_e4m3fn"):
         return f"torch {torch.__version__} has no torch._scaled_mm / torch.float8_e4m3fn (needs torch >= 2.3)"
-    if device.type != "cuda":
-        return f"torch._scaled_mm FP8 GEMMs need a CUDA device; the model is on {device.type}"
-    if not torch.cuda.is_available():
-        return "CUDA is not available (torch.cuda.is_available() is False)"
-    cap = torch.cuda.get_device_capability(device)
-    if tuple(cap) < MIN_CAPABILITY:
-        name = torch.cuda.get_device_name(device)
-        return (f"FP8 GEMMs need compute capability >= {MIN_CAPABILITY[0]}.{MIN_CAPABILITY[1]} (Ada / Hopper or newer); "
-                f"{name} has {cap[0]}.{cap[1]}")
-    return None
+    return cuda_fp8_reason(device, "torch._scaled_mm FP8 GEMMs")
 
 
 def layer_unsupported(linear: nn.Linear) -> str | None:
@@ -99,8 +89,7 @@ class ScaledMMFP8Linear(FP8LinearBase):
         out_dtype = _autocast_dtype(x.device.type) or x.dtype
         if out_dtype not in _OUT_DTYPES:
             out_dtype = torch.float32
-        s_x = self.input_scaling.scale_for(amax_of(x2))
-        s_w = self.weight_scaling.scale_for(amax_of(self.weight))
+        s_x, s_w = self.scales(x2)
         x_fp8 = cast_to_fp8(x2, s_x, self.recipe).contiguous()  # [M, K] row-major
         w_fp8 = cast_to_fp8(self.weight, s_w, self.recipe).contiguous()  # [N, K]
         y = scaled_mm(x_fp8, w_fp8.t(), s_x.reciprocal(), s_w.reciprocal(), out_dtype)  # [M, N]
