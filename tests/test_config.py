@@ -66,10 +66,23 @@ def test_from_upstream_missing_head_disables_it():
     (dict(intermediate_layer_idx=(4, 11)), "4 layers"),
     (dict(aa_order=("frame", "frame")), "aa_order"),
     (dict(depth=0), "depth"),
+    (dict(patch_embed="vit"), "patch_embed must be one of 'dinov2', 'conv'"),
 ])
 def test_invalid_config_rejected(kw, msg):
     with pytest.raises(ValueError, match=msg):
         VGGTConfig(**kw)
+
+
+def test_patch_embed_field():
+    assert VGGTConfig().patch_embed == "dinov2" and VGGTConfig.tiny().patch_embed == "dinov2"
+    assert VGGTConfig.from_upstream(json.loads((Path(__file__).parent / "data" / "tiny_config.json")
+                                               .read_text())).patch_embed == "dinov2"
+    # the conv embed has no DINOv2 encoder, so the (unused) dino config need not match embed_dim
+    cfg = VGGTConfig(embed_dim=64, num_heads=2, patch_embed="conv")
+    assert cfg.dino.embed_dim == 1024
+    with pytest.raises(ValueError, match="DinoConfig.embed_dim"):
+        VGGTConfig(embed_dim=64, num_heads=2)
+    assert VGGTConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
 
 
 def test_kept_layers_are_taps_plus_last():
@@ -92,7 +105,7 @@ def test_shipped_config_files_match_the_dataclasses():
     root = Path(__file__).parents[1] / "configs"
     assert VGGTConfig.from_json(root / "vggt-1b.json") == VGGTConfig()
     assert VGGTConfig.from_json(root / "tiny.json") == VGGTConfig.tiny()
-    for name in ("paper", "official", "every_layer", "once", "naive", "none"):
+    for name in ("default", "paper", "official", "every_layer", "once", "naive", "none"):
         data = json.loads((root / f"merge-{name}.json").read_text())
         data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         assert MergeConfig(**data) == MergeConfig.preset(name), name

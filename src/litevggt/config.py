@@ -98,6 +98,12 @@ class TrackHeadConfig:
         object.__setattr__(self, "out_channels", tuple(int(c) for c in self.out_channels))
 
 
+PATCH_EMBEDS = ("dinov2", "conv")  # VGGTConfig.patch_embed
+# Upstream's aggregator `patch_embed` names of the DINOv2 register ViTs (any name containing "conv"
+# selects upstream's plain Conv2d patch embed instead).
+UPSTREAM_DINO_PATCH_EMBEDS = ("dinov2_vitl14_reg", "dinov2_vitb14_reg", "dinov2_vits14_reg", "dinov2_vitg2_reg")
+
+
 @dataclass(frozen=True)
 class VGGTConfig:
     """Architecture of a VGGT model. The defaults are VGGT-1B.
@@ -121,6 +127,10 @@ class VGGTConfig:
     intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
     keep_all_layers: bool = False  # True reproduces upstream's 24 kept outputs (memory-hungry)
     frames_chunk_size: int = 8  # frames per chunk in the DPT heads
+    # aggregator.patch_embed: "dinov2" (the DINOv2 register ViT described by `dino`; VGGT-1B) or
+    # "conv" (upstream's patch_embed="conv": one strided Conv2d, keys patch_embed.proj.*; `dino` is
+    # then unused). The ImageNet input normalisation applies to both.
+    patch_embed: str = "dinov2"
     dino: DinoConfig = field(default_factory=DinoConfig)
     camera: CameraHeadConfig = field(default_factory=CameraHeadConfig)
     dpt: DPTConfig = field(default_factory=DPTConfig)
@@ -150,7 +160,9 @@ class VGGTConfig:
         n_out = self.depth
         _check(all(0 <= i < n_out for i in idx),
                f"VGGTConfig.intermediate_layer_idx {idx} must lie in [0, {n_out})")
-        _check(self.dino.embed_dim == self.embed_dim,
+        _check(self.patch_embed in PATCH_EMBEDS,
+               f"VGGTConfig.patch_embed must be one of {', '.join(map(repr, PATCH_EMBEDS))}; got {self.patch_embed!r}")
+        _check(self.patch_embed != "dinov2" or self.dino.embed_dim == self.embed_dim,
                f"DinoConfig.embed_dim ({self.dino.embed_dim}) must equal VGGTConfig.embed_dim ({self.embed_dim})")
         _check(self.camera.num_heads > 0 and (2 * self.embed_dim) % self.camera.num_heads == 0,
                f"camera head dim 2*embed_dim={2 * self.embed_dim} must be divisible by its num_heads")
@@ -234,7 +246,14 @@ class VGGTConfig:
                 "patch_embed_dinov2": {"args": ...}, "camera_head": ..., "depth_head": ...,
                 "point_head": ..., "track_head": ..., "track_head.feature_extractor": ...}}``.
                 A dict holding the ``modules`` mapping directly is accepted too. A missing head
-                module means that head is disabled.
+                module means that head is disabled. The aggregator's ``patch_embed`` picks the
+                patch embed as upstream does: a name containing ``"conv"`` gives
+                ``patch_embed="conv"`` (and then no ``patch_embed_dinov2`` module may be given);
+                a DINOv2 register-ViT name gives ``"dinov2"`` (a variant other than ViT-L/14 only
+                with a ``patch_embed_dinov2`` module holding its arguments).
+
+        Raises:
+            ValueError: an unknown ``patch_embed`` kind, or any option litevggt does not build.
         """
         if not isinstance(source, Mapping):
             with open(source) as f:
@@ -252,16 +271,30 @@ class VGGTConfig:
 
         agg = args("aggregator")
         assert agg is not None
-        patch_embed = agg.get("patch_embed", "dinov2_vitl14_reg")
-        if patch_embed not in ("dinov2_vitl14_reg",) and args("patch_embed_dinov2") is None:
-            raise ValueError(f"unsupported aggregator patch_embed {patch_embed!r}: only the DINOv2 "
-                             "register ViT is implemented")
+        upstream_pe = agg.get("patch_embed", "dinov2_vitl14_reg")
+        dino_a = args("patch_embed_dinov2")
+        if not isinstance(upstream_pe, str):
+            raise ValueError(f"aggregator patch_embed must be a string; got {upstream_pe!r}")
+        if "conv" in upstream_pe:  # upstream's own test: any name containing "conv"
+            patch_embed = "conv"
+            if dino_a is not None:
+                raise ValueError(f"aggregator patch_embed={upstream_pe!r} builds no DINOv2 encoder, but the config "
+                                 "has a 'patch_embed_dinov2' module; remove one of them")
+        elif upstream_pe in UPSTREAM_DINO_PATCH_EMBEDS:
+            patch_embed = "dinov2"
+            if upstream_pe != "dinov2_vitl14_reg" and dino_a is None:
+                raise ValueError(f"aggregator patch_embed={upstream_pe!r} needs a 'patch_embed_dinov2' module with "
+                                 "its constructor arguments (only the ViT-L/14 defaults are built in)")
+        else:
+            raise ValueError(f"unknown aggregator patch_embed {upstream_pe!r}; expected 'conv' or one of "
+                             f"{', '.join(map(repr, UPSTREAM_DINO_PATCH_EMBEDS))}")
         for flag in ("qkv_bias", "proj_bias", "ffn_bias"):
             if not agg.get(flag, True):
                 raise ValueError(f"aggregator {flag}=False is not supported (VGGT always uses biases)")
         embed_dim = int(agg.get("embed_dim", 1024))
-        dino_a = args("patch_embed_dinov2")
-        if dino_a is None:  # upstream ViT-L/14 reg defaults
+        if patch_embed == "conv":  # unused; the default keeps the config printable and comparable
+            dino = DinoConfig()
+        elif dino_a is None:  # upstream ViT-L/14 reg defaults
             dino = DinoConfig(img_size=int(agg.get("img_size", 518)), embed_dim=embed_dim)
         else:
             if int(dino_a.get("patch_size", agg.get("patch_size", 14))) != int(agg.get("patch_size", 14)):
@@ -329,7 +362,7 @@ class VGGTConfig:
             rope_freq=float(agg.get("rope_freq", 100)), init_values=float(agg.get("init_values", 0.01)),
             aa_order=tuple(agg.get("aa_order", ("frame", "global"))), aa_block_size=int(agg.get("aa_block_size", 1)),
             intermediate_layer_idx=next(iter(taps)) if taps else (4, 11, 17, 23),
-            dino=dino, camera=camera, dpt=dpt, track=track,
+            patch_embed=patch_embed, dino=dino, camera=camera, dpt=dpt, track=track,
             enable_camera=cam_a is not None, enable_depth=depth_a is not None,
             enable_point=point_a is not None, enable_track=track_a is not None,
         )

@@ -52,16 +52,24 @@ class RotaryEmbedding2D(nn.Module):
         if d % 4:
             raise ValueError(f"2D RoPE needs a head dim divisible by 4; got {d}")
         axis, half = d // 2, d // 4
-        cos_t, sin_t = self.tables(pos, axis)
-        cos_t, sin_t = cos_t[:, :half].to(x.dtype), sin_t[:, :half].to(x.dtype)  # angles are duplicated
-        differentiable = torch.is_grad_enabled() and x.requires_grad  # out= ops have no autograd
+        compiling = torch.compiler.is_compiling()
+        if compiling:  # no host sync (table size), no out= ops: the same values, traceable
+            inv_freq = 1.0 / (self.base ** (torch.arange(0, axis, 2, device=pos.device).float() / axis))  # [half]
+        else:
+            cos_t, sin_t = self.tables(pos, axis)
+            cos_t, sin_t = cos_t[:, :half].to(x.dtype), sin_t[:, :half].to(x.dtype)  # angles are duplicated
+        differentiable = compiling or (torch.is_grad_enabled() and x.requires_grad)  # out= ops: no autograd
         out = None if differentiable else torch.empty_like(x)
         tmp = None if differentiable else torch.empty_like(x[..., :half])
         parts = []
         for a in range(2):  # axis 0: rows (first half of d), axis 1: columns
             p = pos[..., a]  # [B, L]
-            cos = nn.functional.embedding(p, cos_t)  # [B, L, half]
-            sin = nn.functional.embedding(p, sin_t)
+            if compiling:
+                ang = p.float()[..., None] * inv_freq  # [B, L, half]: the table's entries, per token
+                cos, sin = ang.cos().to(x.dtype), ang.sin().to(x.dtype)
+            else:
+                cos = nn.functional.embedding(p, cos_t)  # [B, L, half]
+                sin = nn.functional.embedding(p, sin_t)
             cos, sin = (cos[:, :, None], sin[:, :, None]) if tokens_first else (cos[:, None], sin[:, None])
             lo = a * axis
             x1, x2 = x[..., lo:lo + half], x[..., lo + half:lo + axis]

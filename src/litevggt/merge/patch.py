@@ -45,6 +45,13 @@ def _recompute_context(block: nn.Module, x: Tensor) -> "ForwardPlans | None":
     return None if table is None else table.get(x)
 
 
+@torch.compiler.disable
+def _plan_for(ctx: ForwardPlans, layer: int, metric: Tensor):
+    """Plan building stays out of compiled graphs (host-side bookkeeping, timers, data-dependent sizes):
+    under ``torch.compile`` the block's graph sees a finished plan."""
+    return ctx.plan_for(layer, metric)
+
+
 class MergingBlockMixin:
     """A global block whose attention runs over merged tokens.
 
@@ -70,7 +77,37 @@ class MergingBlockMixin:
         if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
             return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
         y = self.norm1(x)  # [B, N, C]
-        plan = ctx.plan_for(layer, y)
+        plan = _plan_for(ctx, layer, y)
+        x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class MergingBlockMixin:
+    """A global block whose attention runs over merged tokens.
+
+    Modifications (and nothing else): when the current forward's plans cover this block's layer, q,
+    k and v (after the q/k norms and RoPE) are mean-merged into the plan's slots, attention and the
+    output projection run on the merged sequence, and the result is copied back to every source
+    position (unmerge) before LayerScale and the residual; the MLP sees all tokens. The plan is
+    built from this block's normalised input (``norm1(x)``) at plan layers and reused in between.
+    Without plans (outside a merged aggregator forward, or where the layer does not merge) it is the
+    parent block, unchanged.
+    """
+
+    def forward(self, x: Tensor, pos: Tensor | None = None, *args: Any, **kwargs: Any) -> Tensor:
+        ctx: ForwardPlans | None = getattr(self, _CTX_ATTR, None)
+        layer = getattr(self, _LAYER_ATTR, 0)
+        if ctx is None:
+            # Activation checkpointing (torch.utils.checkpoint, non-reentrant: upstream's aggregator and
+            # ours) calls the block again in backward, after the aggregator's forward has dropped the
+            # context: the input tensor it passes is the one of the forward, which finds its context.
+            ctx = _recompute_context(self, x)
+        elif torch.is_grad_enabled():
+            _remember_context(self, x, ctx)
+        if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
+            return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
+        y = self.norm1(x)  # [B, N, C]
+        plan = _plan_for(ctx, layer, y)
         x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
         return x + self.ls2(self.mlp(self.norm2(x)))
 

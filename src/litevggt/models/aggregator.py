@@ -7,7 +7,7 @@ import torch
 from torch import Tensor, nn
 
 from ..config import VGGTConfig
-from ..layers import Block, RotaryEmbedding2D, patch_positions
+from ..layers import Block, ConvPatchEmbed, RotaryEmbedding2D, patch_positions
 from .dinov2 import DinoVisionTransformer
 
 _RESNET_MEAN = (0.485, 0.456, 0.406)
@@ -38,7 +38,11 @@ class Aggregator(nn.Module):
         C = cfg.embed_dim
         self.patch_size = cfg.patch_size
         self.patch_start_idx = cfg.patch_start_idx
-        self.patch_embed = DinoVisionTransformer(cfg.dino, cfg.patch_size)
+        self.patch_embed: nn.Module
+        if cfg.patch_embed == "conv":  # upstream's patch_embed="conv": keys patch_embed.proj.*
+            self.patch_embed = ConvPatchEmbed(cfg.patch_size, C)
+        else:  # DINOv2 register ViT (VGGT-1B)
+            self.patch_embed = DinoVisionTransformer(cfg.dino, cfg.patch_size)
         self.rope = RotaryEmbedding2D(cfg.rope_freq) if cfg.rope_freq > 0 else None
 
         def make_block() -> Block:
@@ -61,7 +65,7 @@ class Aggregator(nn.Module):
         """
         B, S, _, H, W = images.shape
         x = (images - self._resnet_mean) / self._resnet_std
-        patch = self.patch_embed(x.reshape(B * S, 3, H, W))  # [B*S, h*w, C]
+        patch = self.patch_embed(x.reshape(B * S, 3, H, W))  # [B*S, h*w, C] (DINOv2 or conv; same contract)
         h, w = H // self.patch_size, W // self.patch_size
         camera = expand_special(self.camera_token, B, S).to(patch.dtype)
         register = expand_special(self.register_token, B, S).to(patch.dtype)

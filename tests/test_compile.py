@@ -1,0 +1,239 @@
+"""torch.compile (inductor, CPU) of the aggregator, vanilla and LiteVGGT, and of one merged global block.
+
+Tolerance: compiled kernels fuse and reorder reductions (LayerNorm, matmul, softmax sums), so compiled
+outputs equal eager ones to float32 rounding, not bitwise: atol 1e-5, rtol 1e-5 on tokens of magnitude
+~1 (observed: max abs difference ~1e-6 on the tiny model).
+
+Whatever in the library stops a compile is marked ``xfail(strict=True)`` with its cause, so a fix shows
+up as an XPASS. Every test here is ``slow`` (inductor compiles C++; tens of seconds each on 2 cores).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch._dynamo
+from torch import Tensor
+
+import litevggt
+from litevggt import VGGT, MergeConfig, VGGTConfig
+from litevggt.layers import RotaryEmbedding2D
+from litevggt.merge import merged_attention
+from litevggt.merge.plan import build_plan
+
+pytestmark = pytest.mark.slow
+
+TOL = dict(atol=1e-5, rtol=1e-5)
+
+ROPE_CAUSE = ("layers/rope.py: RotaryEmbedding2D.tables sizes its table with int(pos.max()) (a host sync: "
+              "Tensor.item() graph break), and forward writes with torch.mul(..., out=<non-contiguous view>) "
+              "inside a loop (graph break in a loop: the whole RoPE forward falls back to eager)")
+PLAN_TIMER_CAUSE = ("merge/plan.py: ForwardPlans._build times itself with time.perf_counter() (a graph break; "
+                    "the resumed frame then guards on the float t0, so the next call recompiles)")
+LAYER_GUARD_CAUSE = ("merge/patch.py MergingBlockMixin.forward: the int attribute _litevggt_layer and "
+                     "ForwardPlans.plan_for's `layer in self.stats.tokens_per_layer` (merge/plan.py) are guarded, "
+                     "so the block forward recompiles once per global layer and past "
+                     "torch._dynamo.config.recompile_limit (8) the remaining global blocks run eagerly")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def inductor() -> None:
+    """Skip the module where inductor cannot build CPU kernels (no C++ compiler, unsupported platform)."""
+    torch._dynamo.reset()
+    try:
+        f = torch.compile(lambda x: torch.nn.functional.gelu(x) * 2 + 1, backend="inductor", fullgraph=True)
+        x = torch.randn(8, 16)
+        torch.testing.assert_close(f(x), torch.nn.functional.gelu(x) * 2 + 1)
+    except Exception as e:  # noqa: BLE001 - any failure means "cannot compile here"
+        pytest.skip(f"inductor cannot compile on this machine: {type(e).__name__}: {e}")
+    yield
+    torch._dynamo.reset()
+
+
+def _images(seed: int, S: int = 3, H: int = 28, W: int = 42) -> Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(1, S, 3, H, W, generator=g)
+
+
+def _assert_outputs_close(ref: list[Tensor | None], out: list[Tensor | None]) -> None:
+    assert len(ref) == len(out)
+    for i, (a, b) in enumerate(zip(ref, out)):
+        assert (a is None) == (b is None), i
+        if a is not None:
+            torch.testing.assert_close(b, a, **TOL, msg=lambda m: f"layer {i}: {m}")
+
+
+def _tiny_models() -> dict[str, torch.nn.Module]:
+    torch.manual_seed(0)
+    base = VGGT(VGGTConfig.tiny()).eval()
+    lite = litevggt.LiteVGGT(VGGTConfig.tiny(), merge=MergeConfig()).eval()
+    lite.load_state_dict(base.state_dict())
+    return {"vggt": base, "lite": lite}
+
+
+@pytest.mark.parametrize("name", ["vggt", "lite"])
+def test_compiled_aggregator_equals_eager(name):
+    """torch.compile(model.aggregator) with graph breaks allowed (the default): same outputs, two inputs."""
+    model = _tiny_models()[name]
+    agg = model.aggregator
+    torch._dynamo.reset()
+    compiled = torch.compile(agg, backend="inductor")
+    with torch.no_grad():
+        for seed in (0, 1):
+            x = _images(seed)
+            ref, idx = agg(x)
+            ref_stats = getattr(agg, "last_merge_stats", None)
+            out, idx_c = compiled(x)
+            assert idx_c == idx
+            _assert_outputs_close(ref, out)
+            if name == "lite":  # the compiled forward reports what merging did, as eager does
+                stats = agg.last_merge_stats
+                assert stats is not None and stats.tokens_per_layer == ref_stats.tokens_per_layer
+                assert stats.plan_layers == ref_stats.plan_layers
+                assert max(stats.tokens_per_layer.values()) < stats.total_tokens
+
+
+def test_compiled_conv_patch_embed_aggregator_equals_eager():
+    torch.manual_seed(0)
+    agg = VGGT(VGGTConfig.tiny(patch_embed="conv", enable_track=False)).eval().aggregator
+    torch._dynamo.reset()
+    compiled = torch.compile(agg, backend="inductor")
+    with torch.no_grad():
+        x = _images(0)
+        _assert_outputs_close(agg(x)[0], compiled(x)[0])
+
+
+def test_compiled_vanilla_aggregator_does_not_recompile_for_new_images():
+    agg = _tiny_models()["vggt"].aggregator
+    torch._dynamo.reset()
+    compiled = torch.compile(agg, backend="inductor")
+    with torch.no_grad():
+        compiled(_images(0))
+        with torch.compiler.set_stance("fail_on_recompile"):
+            out = compiled(_images(1))
+        _assert_outputs_close(agg(_images(1))[0], out[0])
+
+
+@pytest.mark.xfail(strict=True, raises=RuntimeError, reason=PLAN_TIMER_CAUSE)
+def test_compiled_lite_aggregator_does_not_recompile_for_new_images():
+    agg = _tiny_models()["lite"].aggregator
+    torch._dynamo.reset()
+    compiled = torch.compile(agg, backend="inductor")
+    with torch.no_grad():
+        compiled(_images(0))
+        try:
+            with torch.compiler.set_stance("fail_on_recompile"):
+                compiled(_images(1))
+        except RuntimeError as e:  # the known cause only; any other recompile is a real failure
+            assert "torch_dynamo_resume_in__build" in str(e) and "merge/plan.py" in str(e), str(e)
+            raise
+
+
+@pytest.mark.xfail(strict=True, raises=torch._dynamo.exc.FailOnRecompileLimitHit, reason=LAYER_GUARD_CAUSE)
+def test_lite_aggregator_deeper_than_the_recompile_limit_compiles_every_global_block():
+    """12 global layers (the bench CPU preset's depth). Dynamo only (backend "eager"): the limit is
+    dynamo's, whatever the backend, and this keeps the test quick."""
+    torch.manual_seed(0)
+    cfg = VGGTConfig.tiny(depth=12, intermediate_layer_idx=(2, 5, 8, 11), enable_track=False)
+    agg = litevggt.LiteVGGT(cfg, merge=MergeConfig()).eval().aggregator
+    torch._dynamo.reset()
+    compiled = torch.compile(agg, backend="eager")
+    with torch.no_grad(), torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
+        compiled(_images(0))
+
+
+# ------------------------------------------------------------------ one global block, fixed plan, fullgraph
+def _block_and_plan():
+    """A tiny LiteVGGT's global block 0 with its input, positions and the plan of its first plan layer."""
+    torch.manual_seed(0)
+    agg = litevggt.LiteVGGT(VGGTConfig.tiny(), merge=MergeConfig()).eval().aggregator
+    images = _images(0)
+    with torch.no_grad():
+        tokens, pos, _ = agg.embed(images)  # [B*S, P, C], [B*S, P, 2]
+        BS, P, C = tokens.shape
+        x = tokens.reshape(1, BS * P, C)  # [B, S*P, C]
+        pos = pos.reshape(1, BS * P, 2)  # [B, S*P, 2]
+        blk = agg.global_blocks[0]
+        plan = build_plan(blk.norm1(x), images, agg.patch_start_idx, agg.patch_size, MergeConfig())
+    assert plan.num_slots < plan.num_tokens
+    return blk, x, pos, plan
+
+
+class _TraceableRope(RotaryEmbedding2D):
+    """The same rotation as RotaryEmbedding2D, angles per token (no table sized on the host, no ``out=``):
+    shows that what remains of the merged layer (merge, attention bias, SDPA, unmerge) compiles whole."""
+
+    def forward(self, x: Tensor, pos: Tensor, tokens_first: bool = False) -> Tensor:
+        d = x.shape[-1]
+        axis, half = d // 2, d // 4
+        inv_freq = 1.0 / (self.base ** (torch.arange(0, axis, 2, device=x.device).float() / axis))  # [half]
+        parts = []
+        for a in range(2):  # rows rotate the first half of d, columns the second
+            ang = pos[..., a].float()[..., None] * inv_freq  # [B, L, half]
+            cos, sin = ang.cos().to(x.dtype), ang.sin().to(x.dtype)
+            cos, sin = (cos[:, :, None], sin[:, :, None]) if tokens_first else (cos[:, None], sin[:, None])
+            x1, x2 = x[..., a * axis:a * axis + half], x[..., a * axis + half:(a + 1) * axis]
+            parts += [x1 * cos - x2 * sin, x2 * cos + x1 * sin]
+        return torch.cat(parts, dim=-1)
+
+
+class GraphBreaks(Exception):
+    """A fullgraph compile failed; the message lists every graph break (torch._dynamo.explain)."""
+
+
+def _compile_fullgraph(fn, x: Tensor, expected_in: str) -> Tensor:
+    """``torch.compile(fn, fullgraph=True)(x)``; on failure raise GraphBreaks naming the breaks, after
+    checking that they all lie in `expected_in` (a break elsewhere is a new failure, not the known one)."""
+    torch._dynamo.reset()
+    try:
+        return torch.compile(fn, backend="inductor", fullgraph=True)(x)
+    except torch._dynamo.exc.Unsupported as e:
+        torch._dynamo.reset()
+        ex = torch._dynamo.explain(fn)(x)
+        where = [(r.reason.splitlines()[0], f"{r.user_stack[-1].filename}:{r.user_stack[-1].lineno}")
+                 for r in ex.break_reasons if r.user_stack]
+        assert where and all(expected_in in w for _, w in where), f"unexpected graph breaks: {where}"
+        raise GraphBreaks("; ".join(f"{r} at {w}" for r, w in where)) from e
+
+
+@pytest.mark.xfail(strict=True, raises=GraphBreaks, reason=ROPE_CAUSE)
+def test_merged_global_block_attention_compiles_fullgraph():
+    blk, x, pos, plan = _block_and_plan()
+
+    def fn(x: Tensor) -> Tensor:
+        return merged_attention(blk.attn, blk.norm1(x), pos, plan, False, "mask")
+
+    with torch.no_grad():
+        ref = fn(x)
+        out = _compile_fullgraph(fn, x, expected_in="layers/rope.py")
+    torch.testing.assert_close(out, ref, **TOL)
+
+
+@pytest.mark.xfail(strict=True, raises=GraphBreaks, reason=ROPE_CAUSE)
+def test_vanilla_global_block_compiles_fullgraph():
+    blk, x, pos, _ = _block_and_plan()
+    parent = type(blk)._litevggt_parent  # the unpatched Block class, as in vanilla VGGT
+    with torch.no_grad():
+        ref = parent.forward(blk, x, pos)
+        out = _compile_fullgraph(lambda x: parent.forward(blk, x, pos), x, expected_in="layers/rope.py")
+    torch.testing.assert_close(out, ref, **TOL)
+
+
+def test_merged_global_block_compiles_fullgraph_with_a_traceable_rope():
+    """With RoPE rewritten as above, the merged layer has no graph break: nothing in merge/ stops it."""
+    blk, x, pos, plan = _block_and_plan()
+
+    def fn(x: Tensor) -> Tensor:
+        return merged_attention(blk.attn, blk.norm1(x), pos, plan, False, "mask")
+
+    with torch.no_grad():
+        ref = fn(x)  # the library's RoPE, eager
+        blk.attn.rope = _TraceableRope(blk.attn.rope.base)
+        torch.testing.assert_close(fn(x), ref, **TOL)  # the stand-in rotates as RoPE does
+        torch._dynamo.reset()
+        out = torch.compile(fn, backend="inductor", fullgraph=True)(x)
+        sized = torch.compile(lambda x: merged_attention(blk.attn, blk.norm1(x), pos, plan, True, "mask"),
+                              backend="inductor", fullgraph=True)(x)
+        sized_ref = merged_attention(blk.attn, blk.norm1(x), pos, plan, True, "mask")
+    torch.testing.assert_close(out, ref, **TOL)
+    torch.testing.assert_close(sized, sized_ref, **TOL)
