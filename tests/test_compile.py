@@ -114,19 +114,17 @@ def test_compiled_vanilla_aggregator_does_not_recompile_for_new_images():
         _assert_outputs_close(agg(_images(1))[0], out[0])
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError, reason=PLAN_TIMER_CAUSE)
 def test_compiled_lite_aggregator_does_not_recompile_for_new_images():
+    """Plan building runs outside the graph (torch.compiler.disable), so new images do not recompile."""
     agg = _tiny_models()["lite"].aggregator
     torch._dynamo.reset()
     compiled = torch.compile(agg, backend="inductor")
     with torch.no_grad():
         compiled(_images(0))
-        try:
-            with torch.compiler.set_stance("fail_on_recompile"):
-                compiled(_images(1))
-        except RuntimeError as e:  # the known cause only; any other recompile is a real failure
-            assert "torch_dynamo_resume_in__build" in str(e) and "merge/plan.py" in str(e), str(e)
-            raise
+        with torch.compiler.set_stance("fail_on_recompile"):
+            out = compiled(_images(1))
+        ref = agg(_images(1))
+    _assert_outputs_close(ref[0], out[0])
 
 
 @pytest.mark.xfail(strict=True, raises=torch._dynamo.exc.FailOnRecompileLimitHit, reason=LAYER_GUARD_CAUSE)
@@ -196,7 +194,6 @@ def _compile_fullgraph(fn, x: Tensor, expected_in: str) -> Tensor:
         raise GraphBreaks("; ".join(f"{r} at {w}" for r, w in where)) from e
 
 
-@pytest.mark.xfail(strict=True, raises=GraphBreaks, reason=ROPE_CAUSE)
 def test_merged_global_block_attention_compiles_fullgraph():
     blk, x, pos, plan = _block_and_plan()
 
@@ -209,7 +206,6 @@ def test_merged_global_block_attention_compiles_fullgraph():
     torch.testing.assert_close(out, ref, **TOL)
 
 
-@pytest.mark.xfail(strict=True, raises=GraphBreaks, reason=ROPE_CAUSE)
 def test_vanilla_global_block_compiles_fullgraph():
     blk, x, pos, _ = _block_and_plan()
     parent = type(blk)._litevggt_parent  # the unpatched Block class, as in vanilla VGGT

@@ -206,8 +206,21 @@ class VGGTConfig:
         return cls(**base)
 
     @classmethod
+    def micro(cls, **overrides: Any) -> "VGGTConfig":
+        """The ~4M-parameter model of the shipped ``micro`` checkpoint (112 px; ``configs/train-micro.json``)."""
+        base = dict(
+            img_size=112, embed_dim=112, depth=6, num_heads=4, intermediate_layer_idx=(1, 3, 4, 5),
+            dino=DinoConfig(img_size=112, embed_dim=112, depth=3, num_heads=4),
+            camera=CameraHeadConfig(trunk_depth=2, num_heads=4),
+            dpt=DPTConfig(features=32, out_channels=(16, 32, 64, 64)),
+            enable_track=False,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
     def preset(cls, name: str) -> "VGGTConfig":
-        presets = {"vggt-1b": cls.vggt_1b, "tiny": cls.tiny}
+        presets = {"vggt-1b": cls.vggt_1b, "tiny": cls.tiny, "micro": cls.micro}
         if name not in presets:
             raise ValueError(f"unknown VGGT preset {name!r}; expected one of {sorted(presets)}")
         return presets[name]()

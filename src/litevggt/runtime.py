@@ -25,7 +25,7 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["UsageError", "USAGE_ERRORS", "SIGNAL_EXIT_CODES", "CONFIG_PRESETS", "load_config", "pick_device",
            "available_memory", "exit_code"]
 
-CONFIG_PRESETS = ("vggt-1b", "tiny")
+CONFIG_PRESETS = ("vggt-1b", "tiny", "micro")
 
 
 class UsageError(ValueError):
