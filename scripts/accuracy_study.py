@@ -6,8 +6,8 @@ exact depth, cameras and points; for each frame count S and scene seed, every va
 same images:
 
     vanilla (VGGT, all aggregator layers kept), vggt_star (lean: the heads' taps only), naive
-    (FastVGGT-style), ga_every_layer, lite (GA + cache every 6 layers: LiteVGGT), lite_anchors_first
-    (constant-size plans), official_schedule, random_destinations, size_weighted, finetuned (the
+    (FastVGGT-style), ga_every_layer, lite (GA + cache every 6 layers: LiteVGGT, constant-size plans), lite_paper_order
+    (the paper's order of protection and anchors), official_schedule, random_destinations, size_weighted, finetuned (the
     --finetuned checkpoint with GA merging: "+ fine-tuning"), no_global (every global block switched
     off: the proof that the model needs global attention), and the trivial baselines (a constant
     depth per frame; identity and random poses).
@@ -52,7 +52,7 @@ MAX_POINTS = 20_000
 def merge_variants() -> Dict[str, Optional[MergeConfig]]:
     return {
         "vanilla": None, "vggt_star": None, "naive": MergeConfig.naive(), "ga_every_layer": MergeConfig.every_layer(),
-        "lite": MergeConfig(), "lite_anchors_first": MergeConfig(protection="anchors_first"),
+        "lite": MergeConfig(), "lite_paper_order": MergeConfig.paper(),
         "official_schedule": MergeConfig.official(), "random_destinations": MergeConfig(matching="random"),
         "size_weighted": MergeConfig(size_weighted=True),
     }
@@ -103,9 +103,12 @@ def camera_metrics(pred_E: np.ndarray, gt_E: np.ndarray) -> Dict[str, float]:
 def predict(model: torch.nn.Module, images: torch.Tensor, keep_all: bool = False) -> Dict[str, Any]:
     S, _, H, W = images.shape
     with torch.inference_mode():
-        t0 = time.perf_counter()
-        pred = model(images, keep_all_layers=keep_all) if keep_all else model(images)
-        dt = time.perf_counter() - t0
+        times = []
+        for _ in range(2):  # the faster of two runs (the first warms caches)
+            t0 = time.perf_counter()
+            pred = model(images, keep_all_layers=keep_all) if keep_all else model(images)
+            times.append(time.perf_counter() - t0)
+        dt = min(times)
     E, K = pose_encoding_to_extri_intri(pred["pose_enc"].double(), (H, W))
     E, K = E[0].numpy(), K[0].numpy()
     depth = pred["depth"][0, ..., 0].double().numpy()

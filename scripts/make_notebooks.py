@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Regenerate notebooks/*.ipynb (stored without outputs; CI executes them with the tiny model)."""
+"""Regenerate notebooks/*.ipynb (stored without outputs; CI executes them with the shipped micro model)."""
 from pathlib import Path
 
 import nbformat as nbf
@@ -20,26 +20,24 @@ QUICKSTART = [
 Load a model, patch it with LiteVGGT's geometry-aware cached token merging, and compare it with
 vanilla VGGT: time, tokens entering global attention, and output deviation.
 
-This notebook runs anywhere with a **tiny random-weight model** (so CI can execute it). With the
-real checkpoint, set `CKPT = "facebook/VGGT-1B"` (needs `pip install 'litevggt[hub]'` and internet)
-or a path to `model.pt`; random weights say nothing about geometry.""",
+This notebook runs anywhere with the **micro model shipped with the package** (a 4M-parameter VGGT
+trained on the synthetic generator's rooms at 112 px: its geometry is real, and the ground truth of
+the rendered room is exact, so every number below is an error against the truth). With the real
+checkpoint, set `CKPT = "facebook/VGGT-1B"` (needs `pip install 'litevggt[hub]'` and internet) or a
+path to `model.pt`.""",
     """import time
+import numpy as np
 import torch
 import matplotlib.pyplot as plt
 import litevggt
 from litevggt.data.synthetic import render_scene
-from litevggt.testing import randomize_weights
 torch.set_grad_enabled(False)  # inference only: the caller decides the grad mode
 
-CKPT = None  # e.g. "facebook/VGGT-1B" or "/path/to/model.pt"
+CKPT = "micro"  # or "facebook/VGGT-1B", or "/path/to/model.pt"
 device = "cuda" if torch.cuda.is_available() else "cpu"
-if CKPT is None:
-    cfg = litevggt.VGGTConfig.tiny(enable_track=False)
-    vggt = randomize_weights(litevggt.VGGT(cfg), seed=0)
-    H, W, S = 112, 140, 12
-else:
-    vggt = litevggt.VGGT.from_pretrained(CKPT)
-    H, W, S = 392, 518, 32
+vggt = litevggt.VGGT.from_pretrained(CKPT)
+W = vggt.config.img_size  # 112 for micro, 518 for VGGT-1B
+H, S = W * 3 // 4 // 14 * 14, 16
 vggt = vggt.to(device).eval()""",
     """md:## Input: a rendered, photo-textured room (exact ground truth available)""",
     """scene = render_scene(num_frames=S, height=H, width=W, trajectory="orbit", seed=0)
@@ -61,6 +59,18 @@ stats = lite.last_merge_stats
 print(f"vanilla {t_ref:.3f}s  lite {t_lite:.3f}s  speedup {t_ref / t_lite:.2f}x")
 print(f"tokens entering global attention: {stats.tokens_per_layer[0]} of {stats.total_tokens} "
       f"({100 * stats.kept_fraction(0):.0f}%), plans built at layers {stats.plan_layers}")""",
+    """md:## Against the exact ground truth""",
+    """def absrel(pred_depth):
+    d, gt = pred_depth[0, ..., 0].double().cpu().numpy(), scene.depth.double().numpy()
+    errs = []
+    for i in range(S):  # per-frame median scaling (depth is up to scale)
+        v = gt[i] > 0
+        errs.append(np.mean(np.abs(d[i][v] * np.median(gt[i][v]) / np.median(d[i][v]) - gt[i][v]) / gt[i][v]))
+    return float(np.mean(errs))
+
+const = float(np.mean([np.mean(np.abs(np.median(g[g > 0]) - g[g > 0]) / g[g > 0]) for g in scene.depth.numpy()]))
+print(f"depth AbsRel: vanilla {absrel(ref['depth']):.3f}, LiteVGGT {absrel(out['depth']):.3f} "
+      f"(a constant depth per frame: {const:.3f})")""",
     """def rel(a, b):
     return float((a - b).norm() / b.norm())
 
@@ -88,7 +98,8 @@ INSIDE = [
 The paper's Figures 5-9 on our own inputs: the gradient and variance maps and the fused
 geometry-aware (GA) map, the three-way partition overlaid on the images, which destinations absorb
 which sources, and how stable the merge plan is across layers (why caching it every 6 layers is
-cheap). Tiny random-weight model: the token-variance part and the matching reflect random features.""",
+cheap). With the shipped micro model (trained on synthetic rooms), so the token variance and the
+matching reflect learned features.""",
     """import torch
 import numpy as np
 import matplotlib.pyplot as plt
@@ -96,12 +107,11 @@ import litevggt
 from litevggt.data.synthetic import render_scene
 from litevggt.merge import MergeConfig, gradient_map, variance_map, normalize_per_frame, ga_map, build_partition, match
 from litevggt.merge.plan import TokenRole
-from litevggt.testing import randomize_weights
 torch.set_grad_enabled(False)  # inference only: the caller decides the grad mode
 
-cfg = litevggt.VGGTConfig.tiny(enable_track=False, depth=6, intermediate_layer_idx=(1, 3, 4, 5))
-model = randomize_weights(litevggt.VGGT(cfg), seed=0).eval()
-S, H, W = 6, 112, 140
+model = litevggt.VGGT.from_pretrained("micro").eval()
+cfg = model.config
+S, H, W = 6, 84, 112
 scene = render_scene(num_frames=S, height=H, width=W, trajectory="walk", seed=1)
 images = scene.images.unsqueeze(0)  # [1, S, 3, H, W]
 p, T = cfg.patch_size, cfg.patch_start_idx

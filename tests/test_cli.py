@@ -133,17 +133,28 @@ def test_info_describes_checkpoint(tmp_path, tiny_state_dict, capsys):
     assert info["parameters"] == 1_299_708 and info["layout"] == "upstream"
 
 
-def test_demo_runs_on_bundled_scene(tmp_path, capsys, caplog):
+def test_demo_runs_on_bundled_scene_with_the_micro_model(tmp_path, capsys, caplog):
     out = tmp_path / "demo"
-    code, _, err = run(["demo", "--out", str(out), "--frames", "3", "--resolution", str(RES)], capsys)
+    code, _, err = run(["demo", "--out", str(out), "--frames", "3"], capsys)
     assert code == 0, err
-    assert "RANDOM weights" in caplog.text and "facebook/VGGT-1B" in caplog.text
+    assert "shipped micro model" in caplog.text and "facebook/VGGT-1B" in caplog.text
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["input"]["frames"] == 3 and summary["model"]["random_weights"] is True
+    assert summary["input"]["frames"] == 3 and summary["model"]["random_weights"] is False
+    assert summary["model"]["checkpoint"] == "micro" and summary["input"]["image_hw"][1] == 112
     pts, _ = read_ply(out / "points.ply")
     assert len(pts) == summary["points"]["dense"] > 0 and np.isfinite(pts).all()
     cams = read_cameras_json(out / "cameras.json")
     assert np.isfinite(cams["intrinsics"]).all() and len(cams["names"]) == 3
+    assert "demo accuracy against the exact ground truth" in caplog.text
+
+
+def test_random_weights_only_on_request(scene_dir, tmp_path, capsys, caplog):
+    out = tmp_path / "rand"
+    code, _, err = run(["reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny", "--resolution", str(RES)],
+                       capsys)
+    assert code == 0, err
+    assert "RANDOM weights" in caplog.text
+    assert json.loads((out / "summary.json").read_text())["model"]["random_weights"] is True
 
 
 def test_memory_estimate_refuses_runs_that_cannot_fit(scene_dir, tmp_path, capsys, monkeypatch):

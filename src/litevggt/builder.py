@@ -26,7 +26,8 @@ def load(source: Any, *, merge: MergeConfig | None = None, config: VGGTConfig | 
 
     Args:
         source: a checkpoint (``.pt``/``.pth``/``.bin`` read with ``weights_only=True``,
-            ``.safetensors``, a hub-style folder, a Hugging Face repo id, a state dict), or a model:
+            ``.safetensors``, a hub-style folder, a Hugging Face repo id, a state dict, or the name of a
+            checkpoint shipped with the package: ``"micro"``, ``"micro-lite"``), or a model:
             our :class:`VGGT` or any VGGT-structured module (upstream's classes included), whose
             tensors are shared, not copied (the source module itself is left unpatched).
         merge: None for vanilla VGGT; a MergeConfig for LiteVGGT (``MergeConfig()`` is the paper's).
@@ -43,8 +44,12 @@ def load(source: Any, *, merge: MergeConfig | None = None, config: VGGTConfig | 
 
     if merge is not None and not isinstance(merge, MergeConfig):
         raise TypeError(f"merge must be a MergeConfig or None; got {type(merge).__name__}")
+    from .weights import is_shipped, shipped_config
+
     if isinstance(config, str):
         config = VGGTConfig.preset(config)
+    if config is None and is_shipped(source):  # "micro", "micro-lite": their own architecture
+        config = shipped_config(source)
     cls = VGGT if merge is None else LiteVGGT
     kwargs = {} if merge is None else {"merge": merge}
     if isinstance(source, nn.Module):

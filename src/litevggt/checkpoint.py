@@ -79,9 +79,17 @@ def _is_hub_id(s: str) -> bool:
 def resolve_source(source: str | os.PathLike) -> Path | str:
     """Check where a checkpoint comes from without reading it: an existing path, or a hub repo id.
 
+    A shipped checkpoint's name (``"micro"``, ``"micro-lite"``) gives its file inside the package.
     Raises CheckpointError for a path that does not exist (with the closest existing folder named),
     so that a typo is never sent to the Hugging Face Hub and is caught before a model is built.
     """
+    from .weights import is_shipped, shipped_path
+
+    if is_shipped(source):  # "micro", "micro-lite": inside the package
+        try:
+            return shipped_path(str(source))
+        except ValueError as e:
+            raise CheckpointError(str(e)) from e
     path = Path(source)
     if path.exists():
         if path.is_dir() and not any((path / n).exists() for n in HUB_FILENAMES):

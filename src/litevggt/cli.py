@@ -283,6 +283,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri
     from .utils.images import load_and_preprocess_images
+    from .weights import is_shipped
 
     from tqdm import tqdm
 
@@ -290,13 +291,9 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     t_start = time.perf_counter()
     # 1. flags, output folder, configuration and checkpoint source: no image is read yet
     results = ResultDir(Path(args.out), args.overwrite)
-    have_ckpt = args.ckpt is not None
-    if have_ckpt:
-        try:
-            resolve_source(args.ckpt)
-        except CheckpointError as e:
-            raise UserError(str(e)) from e
-    cfg = load_config(args.config, have_ckpt)
+    ckpt, cfg = resolve_model(args)
+    have_ckpt = ckpt is not None
+    args.resolution = args.resolution or cfg.img_size
     if args.no_points_head:
         cfg = cfg.replace(enable_point=False)
     cfg = cfg.replace(enable_track=False)  # the track head's keys are checked, then dropped, at load
@@ -324,7 +321,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             bar = tqdm(total=4, desc="reconstruct", unit="stage", leave=False,
                        disable=True if args.quiet else None)  # None: only on a terminal
             t0 = time.perf_counter()
-            model = build_model(cfg, merge, args.ckpt, device, args.fp8)
+            model = build_model(cfg, merge, ckpt, device, args.fp8)
             fp8_used = getattr(model, "_cli_fp8", "off")
             timing = {"model_s": time.perf_counter() - t0}
             bar.set_postfix_str("model ready")
@@ -378,8 +375,8 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                 "input": {"source": str(args.input), "frames": S, "names": names,
                           "colmap_names": exported["colmap_names"], "image_hw": [H, W],
                           "original_hw": [list(i.original_hw) for i in infos]},
-                "model": {"checkpoint": args.ckpt, "random_weights": not have_ckpt, "config": args.config or
-                          ("vggt-1b" if have_ckpt else "tiny"), "device": str(device),
+                "model": {"checkpoint": ckpt, "random_weights": not have_ckpt, "config": args.config or
+                          (ckpt if is_shipped(ckpt) else "vggt-1b"), "device": str(device),
                           "checkpoint_notes": getattr(getattr(model, "_checkpoint_report", None), "notes", list)()},
                 "merge": {"method": merge.method, "config": dict(merge.__dict__)},
                 "fp8": fp8_used,
@@ -423,6 +420,31 @@ def _check_fov(pose_enc, names: list[str]) -> None:
                         "checkpoint does not fit these images (or has random weights)")
 
 
+DEFAULT_MODEL = "micro"  # shipped with the package; used when neither --ckpt nor --config is given
+
+
+def resolve_model(args: argparse.Namespace):
+    """(checkpoint or None for random weights, VGGTConfig) of a run, checked before anything is loaded.
+
+    No ``--ckpt`` and no ``--config``: the shipped micro model (trained on synthetic rooms). ``--config``
+    without ``--ckpt``: random weights of that architecture (for tests and pipelines).
+    """
+    from .checkpoint import CheckpointError, resolve_source
+    from .weights import is_shipped, shipped_config
+
+    ckpt = args.ckpt
+    if ckpt is None and args.config is None:
+        ckpt = DEFAULT_MODEL
+    if ckpt is not None:
+        try:
+            resolve_source(ckpt)
+        except CheckpointError as e:
+            raise UserError(str(e)) from e
+    if is_shipped(ckpt) and args.config is None:
+        return ckpt, shipped_config(ckpt)
+    return ckpt, load_config(args.config, ckpt is not None)
+
+
 def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
     """LiteVGGT from a checkpoint (strict; disabled heads dropped after a check) or the random demo model."""
     import torch
@@ -431,6 +453,10 @@ def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
     from .lite import LiteVGGT
     from .testing import set_constant_fov
 
+    if ckpt == DEFAULT_MODEL and not Path(ckpt).exists():
+        logger.warning("no --ckpt: using the shipped micro model (%s), trained on synthetic rooms at 112 px; for "
+                       "real photos use --ckpt %s (needs internet or a downloaded model.pt: "
+                       "https://huggingface.co/%s/resolve/main/model.pt)", DEFAULT_MODEL, DEFAULT_CKPT, DEFAULT_CKPT)
     if ckpt is not None:
         try:
             model = LiteVGGT.from_vggt(ckpt, merge=merge, config=cfg, fp8="off")
@@ -442,7 +468,7 @@ def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
         except ImportError as e:
             raise UserError(str(e)) from e
     else:
-        logger.warning("no --ckpt: using RANDOM weights (field of view fixed at 1 rad); the geometry is "
+        logger.warning("--config without --ckpt: using RANDOM weights (field of view fixed at 1 rad); the geometry is "
                        "meaningless. Get the real model with --ckpt %s (needs internet or a downloaded model.pt: "
                        "https://huggingface.co/%s/resolve/main/model.pt)", DEFAULT_CKPT, DEFAULT_CKPT)
         with torch.random.fork_rng(devices=[]):
@@ -533,20 +559,50 @@ def demo(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
     from .data.synthetic import render_scene, write_image_folder
 
     ResultDir(Path(args.out), args.overwrite)  # refuse a taken folder before rendering
+    _, cfg = resolve_model(args)
+    res = args.resolution or cfg.img_size
     scene_dir = Path(tempfile.mkdtemp(prefix="litevggt-demo-"))
     try:
         logger.info("rendering the bundled default scene (%d frames, textured room)", args.frames)
-        scene = render_scene(num_frames=args.frames, height=args.resolution * 3 // 4 // 14 * 14,
-                             width=args.resolution, trajectory="orbit", seed=0)
+        scene = render_scene(num_frames=args.frames, height=res * 3 // 4 // 14 * 14,
+                             width=res, trajectory="orbit", seed=0)
         write_image_folder(scene, scene_dir)
         ns = argparse.Namespace(**vars(args))
         ns.input = str(scene_dir / "frame_*.png")  # only the frames, not the ground-truth files beside them
         for k, v in dict(stride=1, max_frames=None, merge="ga", fp8="off", no_points_head=False, pad_mixed=False).items():
             if not hasattr(ns, k):
                 setattr(ns, k, v)
-        return reconstruct(ns, ctx)
+        ns.resolution = res
+        summary = reconstruct(ns, ctx)
+        summary["demo_accuracy"] = demo_accuracy(Path(args.out), scene)
+        return summary
     finally:
         shutil.rmtree(scene_dir, ignore_errors=True)
+
+
+def demo_accuracy(out: Path, scene) -> dict:
+    """The demo's reconstruction against the rendered scene's exact ground truth (logged and returned)."""
+    import numpy as np
+
+    from .eval import metrics as M
+    from .io import read_cameras_json
+
+    cams = read_cameras_json(out / "cameras.json")
+    gt = scene.depth.double().numpy()  # [S, H, W]
+    absrel, const = [], []
+    for i, name in enumerate(scene.names):
+        d = np.load(out / "depth" / f"{Path(name).stem}.npy").astype(np.float64)
+        v = (gt[i] > 0) & np.isfinite(d) & (d > 0)
+        s = np.median(gt[i][v]) / np.median(d[v])
+        absrel.append(float(np.mean(np.abs(s * d[v] - gt[i][v]) / gt[i][v])))
+        const.append(float(np.mean(np.abs(np.median(gt[i][v]) - gt[i][v]) / gt[i][v])))
+    r, _ = M.relative_pose_errors(cams["camera_from_world"][:, :3], scene.extrinsics.double().numpy())
+    acc = {"depth_absrel": float(np.mean(absrel)), "constant_depth_absrel": float(np.mean(const)),
+           "rotation_error_deg_mean": float(np.mean(r)), "rra15": float(np.mean(r < 15))}
+    logger.warning("demo accuracy against the exact ground truth: depth AbsRel %.3f (a constant depth per frame: "
+                   "%.3f), relative rotation error %.1f deg (mean over %d pairs)", acc["depth_absrel"],
+                   acc["constant_depth_absrel"], acc["rotation_error_deg_mean"], len(r))
+    return acc
 
 
 def describe_checkpoint(source: str, config: str | None = None, no_points_head: bool = False) -> dict:
@@ -632,12 +688,13 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--out", required=True, help="output folder (written as a whole: see --overwrite)")
         p.add_argument("--ckpt", help=f"checkpoint file, hub-style folder or Hugging Face repo id (e.g. {DEFAULT_CKPT}); "
-                       "without it a random-weight model is used")
+                       "or a shipped name (micro, micro-lite); without it and without --config: the shipped micro model")
         p.add_argument("--config", help="vggt-1b | tiny | a VGGTConfig JSON | an upstream tiny_config.json")
         p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
         p.add_argument("--conf-threshold", type=_percentile, default=50.0,
                        help="drop this percentile (0 <= P < 100) of lowest-confidence depth pixels from the points")
-        p.add_argument("--resolution", type=_resolution, default=518, help="image width fed to the model (multiple of 14)")
+        p.add_argument("--resolution", type=_resolution, default=None,
+                       help="image width fed to the model (multiple of 14; default: the model's own, 518 for VGGT-1B)")
         p.add_argument("--cameras", default="original", choices=["original", "model"],
                        help="write cameras for the original photos (default) or for the model's input images")
         p.add_argument("--colmap-format", default="bin", choices=["bin", "txt"], help="COLMAP model format (default bin)")

@@ -126,6 +126,10 @@ class SourceConfig:
         nearby: readers: frames are drawn within ``nearby * frames`` of a random start frame (upstream's
             ``get_nearby`` expand ratio 2); 0: anywhere in the sequence.
         cache: raw samples kept in memory (useful with a small ``num_scenes``); 0: none.
+        pool_frames: synthetic: render ``pool_frames`` frames of each scene's trajectory once (cached
+            with ``cache``) and draw every sample's frames from them (a random subset in path order:
+            varied baselines, and rendering no longer dominates a CPU step); null: render exactly the
+            sample's frames. Must be at least ``data.frames[1]``.
     """
 
     kind: str = "synthetic"
@@ -139,6 +143,7 @@ class SourceConfig:
     fov_x: tuple[float, float] = (55.0, 75.0)
     nearby: float = 2.0
     cache: int = 0
+    pool_frames: int | None = None
 
     def __post_init__(self) -> None:
         o = "SourceConfig"
@@ -175,6 +180,10 @@ class SourceConfig:
         object.__setattr__(self, "fov_x", fov)
         _real(o, "nearby", self.nearby, 0.0)
         _int(o, "cache", self.cache, 0)
+        if self.pool_frames is not None:
+            if self.kind != "synthetic":
+                _fail(f"{o}.pool_frames is for synthetic sources only; got kind {self.kind!r}")
+            _int(o, "pool_frames", self.pool_frames, 1)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str = "data.sources[]") -> "SourceConfig":
@@ -250,6 +259,11 @@ class DataConfig:
             _fail(f"{o}.augment must be a bool; got {self.augment!r}")
         _int(o, "val_frames", self.val_frames, 1)
         _int(o, "workers", self.workers, 0)
+        for i, src in enumerate(self.sources):
+            need = max(int(self.frames[1]), int(self.val_frames))
+            if src.pool_frames is not None and src.pool_frames < need:
+                _fail(f"data.sources[{i}].pool_frames must be >= the largest frame count ({need}); "
+                      f"got {src.pool_frames}")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "DataConfig":

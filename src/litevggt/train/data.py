@@ -133,7 +133,18 @@ class SyntheticSource(Source):
 
     def load(self, rng: np.random.Generator, index: int, num_frames: int, split: str) -> RawSample:
         k = index % self.cfg.num_scenes if self.cfg.num_scenes else index
-        key = (split, k, num_frames)
+        pool = self.cfg.pool_frames
+        if pool is not None:
+            if num_frames > pool:
+                raise ValueError(f"a sample of {num_frames} frames needs pool_frames >= {num_frames}; got {pool}")
+            raw = self._cached((split, k, pool))
+            ids = np.sort(rng.choice(pool, size=num_frames, replace=False))  # path order, varied baselines
+            return RawSample(images=raw.images[ids], depths=raw.depths[ids], extrinsics=raw.extrinsics[ids],
+                             intrinsics=raw.intrinsics[ids], name=raw.name, ids=[int(i) for i in ids])
+        return self._cached((split, k, num_frames))
+
+    def _cached(self, key: tuple) -> RawSample:
+        split, k, num_frames = key
         with self._lock:
             if key in self._cache:
                 self._cache.move_to_end(key)

@@ -1,0 +1,102 @@
+#!/usr/bin/env python
+"""Mutation check of the merging method: each mutant must make the merge tests fail.
+
+A fixed list of mutations of `litevggt/merge/` (the plan pipeline, merged attention, the adapter), each a
+one-line change that alters what the method computes (reused layers running full attention, the plan
+built from something other than the block's normalised input, off-by-one cells, a flipped comparison,
+...). For each: apply it to a copy of the source tree, run the fast merge tests
+(tests/test_merge_reference.py, tests/test_merge_math.py, tests/test_lite.py) with `-x`, restore. A mutant
+whose tests pass "survives" and is reported. Writes JSON.
+
+    python scripts/mutation_check.py                      # about 3-6 minutes on 2 cores
+    python scripts/mutation_check.py --out benchmarks/mutation.json
+
+(A full mutmut run over merge/ would take hours on 2 cores; this is the CI-sized check.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TESTS = ["tests/test_merge_reference.py", "tests/test_merge_math.py", "tests/test_lite.py"]
+
+# (file under src/litevggt, exact text, replacement, what it breaks)
+MUTANTS = [
+    ("merge/patch.py", "if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):",
+     "if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer) or layer % 2 == 1:",
+     "reused layers run full attention"),
+    ("merge/patch.py", "plan = _plan_for(ctx, layer, y)", "plan = _plan_for(ctx, layer, x.flip(-1))",
+     "plan built from the wrong input"),
+    ("merge/patch.py", "plan = _plan_for(ctx, layer, y)", "plan = _plan_for(ctx, layer, x)",
+     "plan built from the un-normalised input"),
+    ("merge/plan.py", "if self.current is None or cfg.recompute_at(layer):", "if self.current is None:",
+     "plans never recomputed"),
+    ("merge/plan.py", "if self.current is None or cfg.recompute_at(layer):", "if True:",
+     "plan rebuilt at every layer"),
+    ("merge/plan.py", "patch_role[:, 0] = dst  # the whole first frame", "patch_role[:, 0] = src",
+     "first frame merged away"),
+    ("merge/plan.py", "best[:, start:start + c] = sim.max(dim=-1).indices", "best[:, start:start + c] = sim.min(dim=-1).indices",
+     "least similar destination"),
+    ("merge/plan.py", "top = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :k]  # [B*S, k]\n            protected",
+     "top = torch.sort(flat, dim=1, descending=False, stable=True).indices[:, :k]  # [B*S, k]\n            protected",
+     "protects the lowest GA scores (paper's order)"),
+    ("merge/plan.py", "local = key_c.argmin(dim=-1, keepdim=True)", "local = key_c.argmax(dim=-1, keepdim=True)",
+     "anchor is the highest score of a cell"),
+    ("merge/attention.py", "return plan_mod.unmerge(plan, out)  # [B, N, C]", "return plan_mod.unmerge(plan, out) * 1.001  # [B, N, C]",
+     "unmerge scaled"),
+    ("merge/attention.py", "qm, km, vm = (plan_mod.merge(plan, t).transpose(1, 2) for t in (q, k, v))",
+     "qm, km, vm = (plan_mod.merge(plan, t).transpose(1, 2) for t in (q, q, v))", "keys merged from queries"),
+    ("merge/config.py", "return self.enabled and layer >= self.start_layer", "return self.enabled and layer > self.start_layer",
+     "first merged layer skipped"),
+]
+
+
+def run_mutant(src_root: Path, rel: str, old: str, new: str) -> dict:
+    path = src_root / "src" / "litevggt" / rel
+    text = path.read_text()
+    if old not in text:
+        return {"status": "not applicable (text not found)"}
+    path.write_text(text.replace(old, new, 1))
+    t0 = time.perf_counter()
+    env = dict(os.environ, PYTHONPATH=str(src_root / "src"), PYTHONDONTWRITEBYTECODE="1")
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *TESTS],
+                       cwd=src_root, env=env, capture_output=True, text=True)
+    path.write_text(text)
+    killed = r.returncode != 0
+    last = [ln for ln in r.stdout.strip().splitlines() if ln.strip()][-1:] or [""]
+    return {"status": "killed" if killed else "SURVIVED", "seconds": round(time.perf_counter() - t0, 1),
+            "tests": last[0]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="benchmarks/mutation.json")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / "tree"
+        shutil.copytree(ROOT / "src", copy / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+        shutil.copytree(ROOT / "tests", copy / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copy(ROOT / "pyproject.toml", copy / "pyproject.toml")
+        results = []
+        for rel, old, new, what in MUTANTS:
+            res = {"file": rel, "mutation": what, **run_mutant(copy, rel, old, new)}
+            print(f"{res['status']:9s} {rel:20s} {what}  ({res.get('tests', '')})", flush=True)
+            results.append(res)
+    survived = [r for r in results if r["status"] == "SURVIVED"]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"tests": TESTS, "mutants": results, "survived": len(survived)}, indent=1) + "\n")
+    print(f"{len(results) - len(survived)} of {len(results)} mutants killed; {len(survived)} survived")
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
