@@ -364,3 +364,23 @@ def test_configuration_errors_name_the_culprit(tmp_path):
     with pytest.raises(ValueError, match="no gradient-clip group.*'camera_head'"):
         Trainer(tiny().replace(optim=OptimConfig(clip={"aggregator": 1.0, "depth_head": 1.0})), out, device="cpu")
     assert not out.exists()  # refused before anything was written
+
+
+def test_frame_pool_samples_are_subsets_of_one_render():
+    """pool_frames: a scene's trajectory is rendered once and every sample draws its frames from it, in path
+    order; the pool must hold the largest frame count."""
+    from litevggt.train.data import SyntheticSource
+    src_cfg = SourceConfig(num_scenes=2, cache=2, pool_frames=6, render_size=(42, 56))
+    src = SyntheticSource(src_cfg, 56, seed=0)
+    a = src.load(np.random.default_rng(1), 0, 3, "train")
+    b = src.load(np.random.default_rng(2), 0, 4, "train")
+    full = src._cached(("train", 0, 6))
+    for s in (a, b):
+        assert s.ids == sorted(s.ids) and len(set(s.ids)) == len(s.ids)
+        np.testing.assert_array_equal(s.images, full.images[s.ids])
+        np.testing.assert_array_equal(s.extrinsics, full.extrinsics[s.ids])
+    assert len(src._cache) == 1  # one render for both samples
+    with pytest.raises(ValueError, match="pool_frames"):
+        DataConfig(sources=(SourceConfig(pool_frames=2),), image_size=56, frames=(2, 3), images_per_batch=6)
+    with pytest.raises(ValueError, match="synthetic"):
+        SourceConfig(kind="scannet", root="x", pool_frames=4)
