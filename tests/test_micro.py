@@ -32,7 +32,7 @@ def test_shipped_checkpoints_load_offline_and_strictly(name):
     assert hashlib.sha256(path.read_bytes()).hexdigest() == info["sha256"]
     assert info["command"].startswith("litevggt train configs/") and isinstance(info["seed"], int)
     m = VGGT.from_pretrained(name)
-    assert m.config == litevggt.VGGTConfig.from_dict(info["config"])
+    assert m.config == litevggt.VGGTConfig.from_dict(info["config"]) == litevggt.VGGTConfig.micro()
     lite = LiteVGGT.from_vggt(name)
     assert isinstance(lite, LiteVGGT) and lite.merge_config == MergeConfig()
     for k, v in m.state_dict().items():
@@ -71,12 +71,14 @@ def results():
 def test_micro_beats_the_constant_depth_baseline_by_a_wide_margin(results):
     for seed, r in results.items():
         absrel, const, rot = r["micro"]
-        # measured (study, S=8): micro AbsRel ~MICRO_ABSREL vs constant ~CONST_ABSREL; half is far outside the spread
+        # measured (benchmarks/accuracy_micro.json, S=8, 3 held-out scenes): micro 0.076 +- 0.014 against a
+        # constant depth 0.422 +- 0.082; half the constant's error is ~10 spreads above the model's
         assert absrel < 0.5 * const, (seed, absrel, const)
 
 
 def test_finetuned_lite_with_merging_is_no_worse_than_micro_with_merging(results):
     for seed, r in results.items():
         merged, tuned = r["micro_merged"][0], r["lite_tuned"][0]
-        # margin: MARGIN (the study's seed spread of the AbsRel difference)
+        # measured (S=8): micro merged 0.076 +- 0.014, micro-lite merged 0.080 +- 0.012 (S=16: 0.073 vs 0.070);
+        # the margin (10% + 0.005, about one scene-to-scene spread) allows that noise and no more
         assert tuned <= merged * 1.10 + 0.005, (seed, merged, tuned)
