@@ -86,6 +86,10 @@ def main(argv=None) -> int:
         shutil.copytree(ROOT / "src", copy / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
         shutil.copytree(ROOT / "tests", copy / "tests", ignore=shutil.ignore_patterns("__pycache__"))
         shutil.copy(ROOT / "pyproject.toml", copy / "pyproject.toml")
+        control = run_mutant(copy, "merge/config.py", "import math", "import math")  # unmodified tree
+        if control["status"] != "SURVIVED":
+            raise SystemExit(f"the merge tests fail on the unmodified tree ({control['tests']}): fix them first")
+        print(f"control   (unmodified tree)    {control['tests']}", flush=True)
         results = []
         for rel, old, new, what in MUTANTS:
             res = {"file": rel, "mutation": what, **run_mutant(copy, rel, old, new)}
@@ -93,7 +97,8 @@ def main(argv=None) -> int:
             results.append(res)
     survived = [r for r in results if r["status"] == "SURVIVED"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"tests": TESTS, "mutants": results, "survived": len(survived)}, indent=1) + "\n")
+    Path(args.out).write_text(json.dumps({"tests": TESTS, "control": control, "mutants": results,
+                                          "survived": len(survived)}, indent=1) + "\n")
     print(f"{len(results) - len(survived)} of {len(results)} mutants killed; {len(survived)} survived")
     return 1 if survived else 0
 

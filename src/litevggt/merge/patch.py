@@ -82,55 +82,6 @@ class MergingBlockMixin:
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
-class MergingBlockMixin:
-    """A global block whose attention runs over merged tokens.
-
-    Modifications (and nothing else): when the current forward's plans cover this block's layer, q,
-    k and v (after the q/k norms and RoPE) are mean-merged into the plan's slots, attention and the
-    output projection run on the merged sequence, and the result is copied back to every source
-    position (unmerge) before LayerScale and the residual; the MLP sees all tokens. The plan is
-    built from this block's normalised input (``norm1(x)``) at plan layers and reused in between.
-    Without plans (outside a merged aggregator forward, or where the layer does not merge) it is the
-    parent block, unchanged.
-    """
-
-    def forward(self, x: Tensor, pos: Tensor | None = None, *args: Any, **kwargs: Any) -> Tensor:
-        ctx: ForwardPlans | None = getattr(self, _CTX_ATTR, None)
-        layer = getattr(self, _LAYER_ATTR, 0)
-        if ctx is None:
-            # Activation checkpointing (torch.utils.checkpoint, non-reentrant: upstream's aggregator and
-            # ours) calls the block again in backward, after the aggregator's forward has dropped the
-            # context: the input tensor it passes is the one of the forward, which finds its context.
-            ctx = _recompute_context(self, x)
-        elif torch.is_grad_enabled():
-            _remember_context(self, x, ctx)
-        if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
-            return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
-        y = self.norm1(x)  # [B, N, C]
-        plan = _plan_for(ctx, layer, y)
-        x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
-        return x + self.ls2(self.mlp(self.norm2(x)))
-
-
-_RECOMPUTE_ATTR = "_litevggt_recompute"
-
-
-def _remember_context(block: nn.Module, x: Tensor, ctx: "ForwardPlans") -> None:
-    """Map the block's input tensor (weakly: nothing is kept alive) to the forward's context."""
-    from torch.utils.weak import WeakTensorKeyDictionary
-
-    table = block.__dict__.get(_RECOMPUTE_ATTR)
-    if table is None:
-        table = WeakTensorKeyDictionary()
-        block.__dict__[_RECOMPUTE_ATTR] = table
-    table[x] = ctx
-
-
-def _recompute_context(block: nn.Module, x: Tensor) -> "ForwardPlans | None":
-    table = block.__dict__.get(_RECOMPUTE_ATTR)
-    return None if table is None else table.get(x)
-
-
 class MergingAggregatorMixin:
     """An aggregator whose forward hands its global blocks a fresh :class:`ForwardPlans`.
 
