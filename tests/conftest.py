@@ -35,3 +35,30 @@ def tiny_config():
 def tiny_model(tiny_config, tiny_state_dict):
     from litevggt import VGGT
     return VGGT.from_pretrained(tiny_state_dict, config=tiny_config).eval()
+
+
+# ---------------------------------------------------------------------------------------- shared by the CLI tests
+@pytest.fixture(scope="session")
+def scene_dir(tmp_path_factory):
+    """Four rendered frames of the synthetic room (112 x 140), with its ground-truth files beside them."""
+    from litevggt.data.synthetic import render_scene, write_image_folder
+    d = tmp_path_factory.mktemp("scene")
+    write_image_folder(render_scene(num_frames=4, height=112, width=140, seed=0), d)
+    return d
+
+
+def run_cli(args, capsys):
+    """``litevggt ARGS`` in this process: (exit code, stdout, stderr)."""
+    from litevggt.cli import main
+    code = main(args)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module (training tests: tiny steps are much slower and noisier with more)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

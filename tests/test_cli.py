@@ -9,24 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from litevggt.cli import main
+
+from conftest import run_cli as run
 from litevggt.io import read_cameras_json, read_colmap_model, read_ply
 
 RES = 140  # small width (multiple of 14) so the tiny model runs in a second
 
 
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    from litevggt.data.synthetic import render_scene, write_image_folder
-    d = tmp_path_factory.mktemp("scene")
-    write_image_folder(render_scene(num_frames=4, height=112, width=140, seed=0), d)
-    return d
-
-
-def run(args, capsys):
-    code = main(args)
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
 
 
 def test_reconstruct_writes_all_outputs(scene_dir, tmp_path, capsys):

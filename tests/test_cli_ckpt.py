@@ -16,19 +16,12 @@ import pytest
 import torch
 
 from litevggt.checkpoint import save_checkpoint
-from litevggt.cli import main
+
+from conftest import run_cli as run
 
 from test_te_checkpoint import to_te_layout
 
 RES = 140
-
-
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    from litevggt.data.synthetic import render_scene, write_image_folder
-    d = tmp_path_factory.mktemp("scene")
-    write_image_folder(render_scene(num_frames=3, height=112, width=140, seed=0), d)
-    return d
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +35,6 @@ def full_sd(tiny_state_dict):
     return sd
 
 
-def run(args, capsys):
-    code = main(args)
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
 
 
 def _write(kind: str, sd: dict, tmp_path: Path) -> Path:

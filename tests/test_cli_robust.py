@@ -18,24 +18,14 @@ import pytest
 
 import litevggt.cli as cli
 from litevggt.cli import main
+
+from conftest import run_cli as run
 from litevggt.io import read_cameras_json, read_colmap_model
 
 RES = 140
 TINY = ["--config", "tiny", "--resolution", str(RES)]
 
 
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    from litevggt.data.synthetic import render_scene, write_image_folder
-    d = tmp_path_factory.mktemp("scene")
-    write_image_folder(render_scene(num_frames=4, height=112, width=140, seed=0), d)
-    return d
-
-
-def run(args, capsys):
-    code = main(args)
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
 
 
 @pytest.fixture

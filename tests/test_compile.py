@@ -45,7 +45,7 @@ def inductor() -> None:
         x = torch.randn(8, 16)
         torch.testing.assert_close(f(x), torch.nn.functional.gelu(x) * 2 + 1)
     except Exception as e:  # noqa: BLE001 - any failure means "cannot compile here"
-        pytest.skip(f"inductor cannot compile on this machine: {type(e).__name__}: {e}")
+        pytest.skip(reason=f"inductor cannot compile on this machine: {type(e).__name__}: {e}")
     yield
     torch._dynamo.reset()
 
@@ -103,20 +103,11 @@ def test_compiled_conv_patch_embed_aggregator_equals_eager():
         _assert_outputs_close(agg(x)[0], compiled(x)[0])
 
 
-def test_compiled_vanilla_aggregator_does_not_recompile_for_new_images():
-    agg = _tiny_models()["vggt"].aggregator
-    torch._dynamo.reset()
-    compiled = torch.compile(agg, backend="inductor")
-    with torch.no_grad():
-        compiled(_images(0))
-        with torch.compiler.set_stance("fail_on_recompile"):
-            out = compiled(_images(1))
-        _assert_outputs_close(agg(_images(1))[0], out[0])
-
-
-def test_compiled_lite_aggregator_does_not_recompile_for_new_images():
-    """Plan building runs outside the graph (torch.compiler.disable), so new images do not recompile."""
-    agg = _tiny_models()["lite"].aggregator
+@pytest.mark.parametrize("name", ["vggt", "lite"])
+def test_compiled_aggregator_does_not_recompile_for_new_images(name):
+    """For LiteVGGT, plan building runs outside the graph (torch.compiler.disable), so new images do not
+    recompile either."""
+    agg = _tiny_models()[name].aggregator
     torch._dynamo.reset()
     compiled = torch.compile(agg, backend="inductor")
     with torch.no_grad():

@@ -23,12 +23,7 @@ from litevggt.train.config import ColorJitterConfig
 PAPER_FREEZE = ("aggregator.patch_embed.*", "point_head.*", "track_head.*")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny(steps=4, *, freeze=("point_head.*", "track_head.*"), lr=(1e-4, 1e-3, 1e-4), data=None, accum=1,

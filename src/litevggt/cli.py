@@ -151,9 +151,10 @@ def extract_video_frames(video: Path, stride: int, max_frames: int | None, work:
 
 def processed_hw(original_hw: tuple[int, int], resolution: int, patch: int = 14) -> tuple[int, int]:
     """(H, W) of an image of `original_hw` after crop-mode preprocessing (width = resolution)."""
-    h0, w0 = original_hw
-    h = max(patch, round(h0 * resolution / w0 / patch) * patch)
-    return min(h, resolution), resolution
+    from .utils.images import resized_hw
+
+    h, w = resized_hw(original_hw, "crop", resolution, patch)
+    return min(h, resolution), w
 
 
 # ---------------------------------------------------------------------------------------- output folder
@@ -278,7 +279,6 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
 
     from . import __version__
     from .checkpoint import CheckpointError, resolve_source
-    from .costs import activation_bytes
     from .merge import MergeConfig
     from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri
@@ -302,6 +302,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                         + ("the camera head" if not cfg.enable_camera else "the depth head"))
     device = pick_device(args.device)
     merge = {"ga": MergeConfig(), "naive": MergeConfig.naive(), "none": MergeConfig.none()}[args.merge]
+    param_bytes = _param_bytes(cfg)  # once: both memory checks use it
 
     with tempfile.TemporaryDirectory(prefix="litevggt-") as tmp:
         # 2. inputs: names and count, and the first image's size
@@ -310,7 +311,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
         S = plan.count
         if plan.first_hw is not None and S:
             H, W = (args.resolution, args.resolution) if args.pad_mixed else processed_hw(plan.first_hw, args.resolution)
-            _check_memory(cfg, merge, S, H, W, device, activation_bytes)
+            _check_memory(cfg, merge, S, H, W, device, param_bytes)
             need = output_bytes(S, H, W, args.conf_threshold, args.sparse_points_per_frame)
         else:
             need = 1 << 20
@@ -337,7 +338,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                                 f"({', '.join(f'{h}x{w}' for h, w in distinct[:4])}); pass --pad-mixed to pad them to "
                                 "one size (white borders, as upstream) or use images from one camera")
             S, _, H, W = images.shape
-            _check_memory(cfg, merge, S, H, W, device, activation_bytes)  # exact sizes now; still before the run
+            _check_memory(cfg, merge, S, H, W, device, param_bytes)  # exact sizes now; still before the run
             timing["load_s"] = time.perf_counter() - t0
             bar.set_postfix_str(f"loaded {S} images")
             bar.update()
@@ -398,8 +399,10 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     return summary
 
 
-def _check_memory(cfg, merge, S: int, H: int, W: int, device, activation_bytes) -> None:
-    need = activation_bytes(cfg, S, H, W, None if merge.method == "none" else merge) + _param_bytes(cfg)
+def _check_memory(cfg, merge, S: int, H: int, W: int, device, param_bytes: int) -> None:
+    from .costs import activation_bytes
+
+    need = activation_bytes(cfg, S, H, W, None if merge.method == "none" else merge) + param_bytes
     free = available_memory(device)
     if free is not None and need > free:
         raise UserError(f"estimated peak memory {need / 2**30:.1f} GiB for {S} frames at {H}x{W} exceeds the "
@@ -649,7 +652,8 @@ def describe_checkpoint(source: str, config: str | None = None, no_points_head: 
                 raise CheckpointError("reconstruct needs the camera and depth heads")
             kept, dropped = drop_disabled_heads(rm, sd)
             check_compatible(rm, kept, strict=True)
-            check_finite(kept)
+            if res["non_finite"]:  # tensor_summary already scanned every entry; the same check and message
+                check_finite(kept)
             res["reconstruct"] = {"accepted": True, "dropped_heads": dropped}
         except CheckpointError as e:
             msg = str(e)

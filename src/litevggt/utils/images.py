@@ -464,17 +464,21 @@ def _resize(img: np.ndarray, new_hw: Tuple[int, int], resample: str) -> torch.Te
     return t.round_().clamp_(0.0, 255.0) / 255.0 if is_u8 else t.clamp_(0.0, 1.0)
 
 
+def resized_hw(original_hw: Tuple[int, int], mode: str, target_size: int, patch_size: int) -> Tuple[int, int]:
+    """``(h, w)`` an image of ``original_hw`` is resized to (before any crop or padding; see
+    :func:`preprocess_images`). In ``"crop"`` mode the output height is ``min(h, target_size)``."""
+    h0, w0 = original_hw
+    if mode == "crop" or w0 >= h0:
+        return max(patch_size, round(h0 * target_size / w0 / patch_size) * patch_size), target_size
+    return target_size, max(patch_size, round(w0 * target_size / h0 / patch_size) * patch_size)
+
+
 def _process_one(
     img: np.ndarray, mode: str, target_size: int, patch_size: int, resample: str
 ) -> Tuple[torch.Tensor, dict]:
     """``[H, W, 3]`` image -> (``[3, h, w]`` float32, fields of its PreprocessInfo before batching)."""
     h0, w0 = img.shape[:2]
-    if mode == "crop" or w0 >= h0:
-        new_w = target_size
-        new_h = max(patch_size, round(h0 * target_size / w0 / patch_size) * patch_size)
-    else:
-        new_h = target_size
-        new_w = max(patch_size, round(w0 * target_size / h0 / patch_size) * patch_size)
+    new_h, new_w = resized_hw((h0, w0), mode, target_size, patch_size)
 
     t = _resize(img, (new_h, new_w), resample)  # [3, new_h, new_w]
     crop_top = pad_top = pad_left = 0
