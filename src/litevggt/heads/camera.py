@@ -57,7 +57,8 @@ class CameraHead(nn.Module):
         if last is None:
             raise ValueError("camera head needs the last aggregator layer; it was not kept")
         iters = self.cfg.num_iterations if num_iterations is None else num_iterations
-        t = self.token_norm(last[:, :, 0])  # [B, S, dim_in]
+        w = self.token_norm.weight
+        t = self.token_norm(last[:, :, 0].to(device=w.device, dtype=w.dtype))  # [B, S, dim_in] (taps may be offloaded)
         B, S, _ = t.shape
         raw: Tensor | None = None
         out: list[Tensor] = []

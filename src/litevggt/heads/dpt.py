@@ -353,7 +353,8 @@ class DPTHead(nn.Module):
         return taps
 
     def forward(self, aggregated_tokens_list: Sequence[Tensor | None], images: Tensor, patch_start_idx: int,
-                frames_chunk_size: int | None = 8) -> tuple[Tensor, Tensor] | Tensor:
+                frames_chunk_size: int | None = 8,
+                output_device: torch.device | str | None = None) -> tuple[Tensor, Tensor] | Tensor:
         """Args:
             aggregated_tokens_list: indexable by layer index (list or dict); entries [B, S, P, dim_in]
                 with P = patch_start_idx + (H/p)*(W/p). Entries other than ``intermediate_layer_idx``
@@ -361,6 +362,8 @@ class DPTHead(nn.Module):
             images: [B, S, 3, H, W]; only its shape is used.
             patch_start_idx: number of special tokens before the patch tokens.
             frames_chunk_size: frames decoded at once (bounds peak memory); None = all.
+            output_device: where the outputs are assembled (e.g. ``"cpu"`` to keep them off the GPU);
+                None = the head's device. Chunks are written into preallocated outputs (no concatenation).
 
         Returns:
             (values [B, S, H, W, output_dim-1], conf [B, S, H, W]), or with ``feature_only`` the
@@ -369,14 +372,22 @@ class DPTHead(nn.Module):
         taps = self._check_inputs(aggregated_tokens_list, images, patch_start_idx, frames_chunk_size)
         S = images.shape[1]
         pe_cache: dict = {}
-        if frames_chunk_size is None or frames_chunk_size >= S:
+        step = S if frames_chunk_size is None else min(frames_chunk_size, S)
+        if step >= S and output_device is None:
             return self._forward_frames(taps, images.shape, patch_start_idx, 0, S, pe_cache)
-        chunks = [self._forward_frames(taps, images.shape, patch_start_idx, s0, min(s0 + frames_chunk_size, S),
-                                       pe_cache)
-                  for s0 in range(0, S, frames_chunk_size)]
-        if self.feature_only:
-            return torch.cat(chunks, dim=1)
-        return torch.cat([c[0] for c in chunks], dim=1), torch.cat([c[1] for c in chunks], dim=1)
+        outs: list[Tensor] | None = None
+        for s0 in range(0, S, step):
+            s1 = min(s0 + step, S)
+            res = self._forward_frames(taps, images.shape, patch_start_idx, s0, s1, pe_cache)
+            parts = [res] if self.feature_only else list(res)
+            if outs is None:  # [B, S, ...] on the output device, filled chunk by chunk
+                dev = parts[0].device if output_device is None else torch.device(output_device)
+                outs = [torch.empty(p.shape[0], S, *p.shape[2:], dtype=p.dtype, device=dev) for p in parts]
+            for o, p in zip(outs, parts):
+                o[:, s0:s1].copy_(p)
+            del res, parts
+        assert outs is not None
+        return outs[0] if self.feature_only else (outs[0], outs[1])
 
     def _forward_frames(self, taps: Sequence[Tensor], image_shape: torch.Size, patch_start_idx: int,
                         s0: int, s1: int, pe_cache: dict) -> tuple[Tensor, Tensor] | Tensor:
@@ -388,8 +399,9 @@ class DPTHead(nn.Module):
 
         maps = []
         for k, tokens in enumerate(taps):
-            # Taps kept in another dtype (e.g. bf16 by a lean aggregator) follow the head's weights.
-            x = tokens[:, s0:s1, patch_start_idx:].to(self.norm.weight.dtype)  # [B, Sc, h*w, C]
+            # Taps kept in another dtype or offloaded to host memory (low-memory mode) come to the head's.
+            x = tokens[:, s0:s1, patch_start_idx:].to(device=self.norm.weight.device,
+                                                      dtype=self.norm.weight.dtype)  # [B, Sc, h*w, C]
             x = self.norm(x.reshape(B * Sc, h * w, x.shape[-1]))  # [B*Sc, h*w, C]
             x = x.permute(0, 2, 1).reshape(B * Sc, x.shape[-1], h, w)  # [B*Sc, C, h, w]
             x = self.projects[k](x)  # [B*Sc, out_channels[k], h, w]

@@ -62,12 +62,14 @@ def _attention_with_bias_channel(q: Tensor, k: Tensor, v: Tensor, bias: Tensor) 
     """softmax(q k^T / sqrt(d) + bias) v without an attn_mask, so flash kernels stay usable.
 
     Args:
-        q, k, v: [B, h, K, d]; bias: [B, 1, K] per key (-inf on padding: clamped to -1e4).
+        q: [B, h, Kq, d] (all K slots, or a chunk of them); k, v: [B, h, K, d]; bias: [B, 1, K] per key
+            (-inf on padding: clamped to -1e4).
     """
-    B, h, K, d = q.shape
+    B, h, Kq, d = q.shape
+    K = k.shape[2]
     extra = 8  # keeps the head dim a multiple of 8
     b = bias.clamp_min(-1e4) * d ** 0.5  # [B, 1, K]
-    q_ext = q.new_zeros(B, h, K, extra)
+    q_ext = q.new_zeros(B, h, Kq, extra)
     q_ext[..., 0] = 1
     k_ext = k.new_zeros(B, h, K, extra)
     k_ext[..., 0] = b.to(k.dtype)

@@ -54,6 +54,7 @@ class Aggregator(nn.Module):
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, C))
         self.register_token = nn.Parameter(torch.zeros(1, 2, cfg.num_register_tokens, C))
         self.gradient_checkpointing = False  # recompute each block in backward (training memory)
+        self.low_memory = None  # a litevggt.lowmem.LowMemoryConfig: chunked inference (VGGT.enable_low_memory)
         self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
         self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
@@ -75,6 +76,19 @@ class Aggregator(nn.Module):
             pos = patch_positions(B * S, (h, w), self.patch_start_idx, images.device)
         return tokens, pos, (h, w)
 
+    def embed_frames(self, images: Tensor, first: int = 0) -> Tensor:
+        """Tokens [B, Sc, P, C] of frames ``first .. first+Sc-1`` of every scene (images [B, Sc, 3, H, W]);
+        frame 0 gets the first-frame camera/register tokens. The same values as :meth:`embed`, per chunk."""
+        B, Sc, _, H, W = images.shape
+        x = (images - self._resnet_mean) / self._resnet_std
+        patch = self.patch_embed(x.reshape(B * Sc, 3, H, W))  # [B*Sc, h*w, C]
+        which = torch.ones(Sc, dtype=torch.long, device=patch.device)
+        if first == 0:
+            which[0] = 0
+        special = torch.cat([self.camera_token[0, which], self.register_token[0, which]], dim=1)  # [Sc, T, C]
+        special = special.to(patch.dtype).unsqueeze(0).expand(B, -1, -1, -1).reshape(B * Sc, -1, patch.shape[-1])
+        return torch.cat([special, patch], dim=1).view(B, Sc, -1, patch.shape[-1])  # [B, Sc, P, C]
+
     def _run(self, block: nn.Module, x: Tensor, pos: Tensor | None) -> Tensor:
         """One block; with ``gradient_checkpointing`` in training, recomputed in backward (non-reentrant)."""
         if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
@@ -88,6 +102,10 @@ class Aggregator(nn.Module):
             images: [B, S, 3, H, W] in [0, 1], H and W multiples of the patch size.
             keep_all_layers: override ``cfg.keep_all_layers`` for this call.
         """
+        if self.low_memory is not None:
+            from ..lowmem import aggregator_forward
+
+            return aggregator_forward(self, images, keep_all_layers, self.low_memory)
         cfg = self.cfg
         B, S, _, H, W = images.shape
         tokens, pos, _ = self.embed(images)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 from torch import Tensor, nn
@@ -13,6 +13,9 @@ from ..config import VGGTConfig
 from ..heads import CameraHead, DPTHead, TrackHead
 from ..validation import check_images, check_query_points
 from .aggregator import Aggregator
+
+if TYPE_CHECKING:
+    from ..lowmem import LowMemoryConfig
 
 
 def autocast_for(device: torch.device | str, dtype: torch.dtype | None = None) -> contextlib.AbstractContextManager:
@@ -85,21 +88,28 @@ class VGGT(nn.Module):
 
     def _forward(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None) -> dict[str, Any]:
         tokens, psi = self.run_aggregator(images, keep_all_layers=keep_all_layers)
-        chunk = self.config.frames_chunk_size
+        lm = self.low_memory
+        chunk = self.config.frames_chunk_size if lm is None or lm.head_chunk is None else lm.head_chunk
+        out_dev = torch.device("cpu") if lm is not None and lm.offload_outputs else None
+        # Low-memory taps go to the heads as stored (bf16 and/or on the host): the heads cast them per chunk.
+        taps = _as_float(tokens) if lm is None else tokens
         out: dict[str, Any] = {}
         # The camera/depth/point heads run in float32 whatever autocast the caller chose (as upstream
         # does on CUDA, but on the device actually in use).
         with torch.autocast(images.device.type, enabled=False):
             if self.camera_head is not None:
-                pose_list = self.camera_head(_as_float(tokens))
+                pose_list = self.camera_head(taps)
+                if out_dev is not None:
+                    pose_list = [p.to(out_dev) for p in pose_list]
                 out["pose_enc"] = pose_list[-1]
                 out["pose_enc_list"] = pose_list
             if self.depth_head is not None:
-                out["depth"], out["depth_conf"] = self.depth_head(_as_float(tokens), images, psi,
-                                                                  frames_chunk_size=chunk)
+                out["depth"], out["depth_conf"] = self.depth_head(taps, images, psi, frames_chunk_size=chunk,
+                                                                  output_device=out_dev)
             if self.point_head is not None:
-                out["world_points"], out["world_points_conf"] = self.point_head(_as_float(tokens), images, psi,
-                                                                                frames_chunk_size=chunk)
+                out["world_points"], out["world_points_conf"] = self.point_head(taps, images, psi,
+                                                                                frames_chunk_size=chunk,
+                                                                                output_device=out_dev)
         if query_points is not None and self.track_head is not None:
             tracks, vis, conf = self.track_head(tokens, images, psi, query_points, frames_chunk_size=chunk)
             out["track"], out["vis"] = tracks[-1], vis
@@ -108,6 +118,45 @@ class VGGT(nn.Module):
         if not self.training:
             out["images"] = images
         return out
+
+    # ------------------------------------------------------------------ low-memory inference
+    @property
+    def low_memory(self) -> "LowMemoryConfig | None":
+        """The low-memory configuration in use, or None (the normal forward)."""
+        return getattr(self.aggregator, "low_memory", None)
+
+    def enable_low_memory(self, config: "LowMemoryConfig | None" = None, **kwargs: Any) -> "VGGT":
+        """Run inference in frame and token chunks with compact (optionally offloaded) taps.
+
+        Off by default. Inference only (the forward refuses with autograd enabled). In float32 the
+        outputs equal the normal forward's within 1e-5 (relative). See :mod:`litevggt.lowmem`;
+        :func:`litevggt.costs.plan_low_memory` picks settings that fit a memory budget.
+
+        Args:
+            config: a :class:`~litevggt.lowmem.LowMemoryConfig`, or None to build one from ``kwargs``
+                (``frame_chunk``, ``token_chunk``, ``query_chunk``, ``head_chunk``, ``tap_dtype``,
+                ``taps="device"|"cpu"``, ``offload_outputs``, ``pin_memory``).
+
+        Returns:
+            the model (for chaining).
+        """
+        from ..lowmem import LowMemoryConfig
+
+        if config is None:
+            config = LowMemoryConfig(**kwargs)
+        elif kwargs:
+            raise TypeError("give either a LowMemoryConfig or keyword arguments, not both")
+        if not isinstance(config, LowMemoryConfig):
+            raise TypeError(f"config must be a LowMemoryConfig; got {type(config).__name__}")
+        if not hasattr(self.aggregator, "embed_frames"):
+            raise TypeError(f"low-memory mode needs litevggt's aggregator; this model has {type(self.aggregator).__name__}")
+        self.aggregator.low_memory = config
+        return self
+
+    def disable_low_memory(self) -> "VGGT":
+        """Back to the normal forward."""
+        self.aggregator.low_memory = None
+        return self
 
     # ------------------------------------------------------------------ loading
     @classmethod

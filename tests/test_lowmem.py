@@ -1,0 +1,139 @@
+"""Low-memory inference (litevggt.lowmem): the chunked forward equals the normal one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import litevggt
+from litevggt import MergeConfig, VGGTConfig
+from litevggt.lowmem import LowMemoryConfig
+from litevggt.testing import randomize_weights
+
+KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+def _model(merge: MergeConfig | None, seed: int = 0, **cfg_kw):
+    cfg = VGGTConfig.tiny(enable_track=False, **cfg_kw)
+    model = litevggt.VGGT(cfg) if merge is None else litevggt.LiteVGGT(cfg, merge)
+    return randomize_weights(model, seed).eval()
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-12))
+
+
+def _both(model, images, **lm):
+    with torch.inference_mode():
+        ref = model(images)
+        ref_stats = getattr(model.aggregator, "last_merge_stats", None)
+        model.enable_low_memory(**lm)
+        try:
+            low = model(images)
+            low_stats = getattr(model.aggregator, "last_merge_stats", None)
+        finally:
+            model.disable_low_memory()
+    return ref, low, ref_stats, low_stats
+
+
+MERGES = {
+    "vanilla": None,
+    "lite": MergeConfig(recompute_layers=(0, 2)),  # a plan at layers 0 and 2, reused at 1 and 3
+    "paper_order": MergeConfig.paper(),
+    "size_weighted": MergeConfig(size_weighted=True),
+    "naive": MergeConfig.naive(),
+    "no_cache": MergeConfig(recompute_layers=None),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MERGES))
+def test_low_memory_equals_normal_forward(name):
+    """B = 2, non-square frames, chunk sizes that divide neither S nor N, several query chunks."""
+    model = _model(MERGES[name])
+    images = torch.rand(2, 5, 3, 56, 70, generator=torch.Generator().manual_seed(1))
+    ref, low, rs, ls = _both(model, images, frame_chunk=2, token_chunk=37, query_chunk=29, head_chunk=3)
+    for k in KEYS:
+        assert low[k].shape == ref[k].shape
+        assert _rel(low[k], ref[k]) <= 1e-5, (name, k, _rel(low[k], ref[k]))
+    if MERGES[name] is not None:
+        assert ls is not None and ls.tokens_per_layer == rs.tokens_per_layer
+        assert ls.plan_layers == rs.plan_layers
+        assert min(ls.tokens_per_layer.values()) < ls.total_tokens  # it did merge
+        for layer, plan in rs.plans.items():
+            assert torch.equal(ls.plans[layer].assign, plan.assign)
+
+
+def test_low_memory_with_layer_options():
+    """Block pairs of two (aa_block_size=2) and a global-first order; keep_all_layers."""
+    model = _model(MergeConfig(), depth=4, aa_block_size=2, aa_order=("global", "frame"),
+                   intermediate_layer_idx=(0, 1, 2, 3))
+    images = torch.rand(1, 3, 3, 42, 56, generator=torch.Generator().manual_seed(2))
+    ref, low, _, _ = _both(model, images, frame_chunk=2, token_chunk=50)
+    for k in KEYS:
+        assert _rel(low[k], ref[k]) <= 1e-5, k
+    with torch.inference_mode():
+        full, _ = model.aggregator(images, keep_all_layers=True)
+        model.enable_low_memory(token_chunk=31)
+        lowfull, _ = model.aggregator(images, keep_all_layers=True)
+    assert len(lowfull) == len(full) and all(t is not None for t in lowfull)
+    for a, b in zip(lowfull, full):
+        assert _rel(a, b) <= 1e-5
+
+
+def test_taps_are_the_normal_layers_and_the_stream_is_not_copied():
+    model = _model(MergeConfig())
+    images = torch.rand(1, 4, 3, 56, 56, generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        ref, _ = model.aggregator(images)
+        model.enable_low_memory(token_chunk=64)
+        low, _ = model.aggregator(images)
+    kept = model.config.kept_layers
+    for i, (a, b) in enumerate(zip(low, ref)):
+        assert (a is None) == (b is None) == (i not in kept)
+        if a is not None:
+            assert _rel(a, b) <= 1e-5
+    last = low[model.config.depth - 1]
+    assert last.shape == ref[-1].shape  # one [B, S, P, 2C] tensor: the residual stream was its global half
+
+
+def test_reduced_precision_and_offloaded_taps():
+    """bf16 taps on the host, outputs on the host: same shapes, small measured deviation."""
+    model = _model(MergeConfig())
+    images = torch.rand(1, 4, 3, 56, 56, generator=torch.Generator().manual_seed(4))
+    ref, low, _, _ = _both(model, images, token_chunk=40, tap_dtype=torch.bfloat16, taps="cpu",
+                           offload_outputs=True)
+    with torch.inference_mode():
+        model.enable_low_memory(tap_dtype=torch.bfloat16, taps="cpu")
+        taps, _ = model.aggregator(images)
+    assert all(t.dtype == torch.bfloat16 and t.device.type == "cpu" for t in taps if t is not None)
+    dev = {k: _rel(low[k], ref[k]) for k in KEYS}
+    assert all(low[k].device.type == "cpu" and low[k].dtype == ref[k].dtype for k in KEYS)
+    # bf16 keeps 8 bits of mantissa (relative step 2^-8 = 0.004): outputs move, but by less than that.
+    assert 0 < max(dev.values()) < 0.05, dev
+
+
+def test_low_memory_refuses_autograd_and_bad_settings():
+    model = _model(None)
+    model.enable_low_memory()
+    with pytest.raises(RuntimeError, match="inference only"):
+        model(torch.rand(1, 2, 3, 28, 28))
+    model.disable_low_memory()
+    assert model.low_memory is None
+    for bad in (dict(frame_chunk=0), dict(token_chunk=-3), dict(query_chunk=2.5), dict(taps="gpu"),
+                dict(tap_dtype=torch.int8), dict(head_chunk=True)):
+        with pytest.raises(ValueError, match="LowMemoryConfig"):
+            model.enable_low_memory(**bad)
+    with pytest.raises(TypeError, match="either"):
+        model.enable_low_memory(LowMemoryConfig(), frame_chunk=2)
+
+
+def test_low_memory_needs_our_aggregator():
+    """Models whose aggregator is foreign (patched upstream-structured modules) say so instead of failing deep."""
+    model = _model(None)
+
+    class Foreign(torch.nn.Module):
+        pass
+
+    model.aggregator = Foreign()
+    with pytest.raises(TypeError, match="litevggt's aggregator"):
+        model.enable_low_memory()
