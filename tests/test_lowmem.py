@@ -137,3 +137,83 @@ def test_low_memory_needs_our_aggregator():
     model.aggregator = Foreign()
     with pytest.raises(TypeError, match="litevggt's aggregator"):
         model.enable_low_memory()
+
+
+# ---------------------------------------------------------------------------------------- the planner
+def test_planner_terms_and_choices():
+    from litevggt.memory import estimate, largest_fitting_frames, plan_low_memory
+
+    cfg = VGGTConfig(enable_track=False)  # VGGT-1B, analytic only (nothing is allocated)
+    lite, star = MergeConfig(), None
+    normal = estimate(cfg, 1000, 392, 518, lite, precision="bf16")
+    low = estimate(cfg, 1000, 392, 518, lite, precision="bf16", low_memory=LowMemoryConfig(head_chunk=1))
+    off = estimate(cfg, 1000, 392, 518, lite, precision="bf16",
+                   low_memory=LowMemoryConfig(head_chunk=1, taps="cpu", offload_outputs=True))
+    assert off.peak_bytes < low.peak_bytes < normal.peak_bytes
+    assert off.host_bytes >= low.parts["taps"] > 0  # the taps moved to the host
+    # merging changes the normal forward's peak little (it saves compute), the low-memory one's a lot
+    star_low = estimate(cfg, 1000, 392, 518, star, precision="bf16", low_memory=LowMemoryConfig(head_chunk=1))
+    assert abs(estimate(cfg, 1000, 392, 518, star, precision="bf16").peak_bytes - normal.peak_bytes) < 0.05 * normal.peak_bytes
+    assert star_low.phases["aggregator"] > low.phases["aggregator"]
+    # more frames never need less memory; the planner's answer fits its budget
+    sizes = [estimate(cfg, S, 392, 518, lite, precision="bf16").peak_bytes for S in (10, 100, 1000)]
+    assert sizes == sorted(sizes)
+    budget = 24 * 2 ** 30
+    plan = plan_low_memory(cfg, 1000, 392, 518, budget, lite, precision="bf16")
+    assert plan is not None and plan.peak_bytes <= budget
+    n = largest_fitting_frames(cfg, 392, 518, budget, lite, precision="bf16")
+    assert plan_low_memory(cfg, n, 392, 518, budget, lite, precision="bf16") is not None
+    assert plan_low_memory(cfg, n + 1, 392, 518, budget, lite, precision="bf16") is None
+    with pytest.raises(ValueError, match="precision"):
+        estimate(cfg, 10, 392, 518, precision="int4")
+    with pytest.raises(ValueError, match="frames"):
+        estimate(cfg, 0, 392, 518)
+
+
+def test_cli_low_memory_auto_on_off(scene_dir, tmp_path, capsys, monkeypatch):
+    """auto: the normal forward where it fits, low-memory where only that fits; off: a refusal naming what
+    would fit; on: always. The low-memory run writes the normal run's cameras."""
+    import json
+
+    import numpy as np
+
+    import litevggt.cli as cli
+    from conftest import run_cli
+    from litevggt.io import read_cameras_json
+    from litevggt.memory import estimate
+
+    cfg = VGGTConfig.tiny(enable_track=False)
+    H, W = 112, 140
+    normal = estimate(cfg, 4, H, W, MergeConfig(), include_weights=False).peak_bytes
+    lean = estimate(cfg, 4, H, W, MergeConfig(), include_weights=False,
+                    low_memory=LowMemoryConfig(head_chunk=1)).peak_bytes
+    assert lean < normal
+    calls = []
+
+    def free(device):  # the first check (weights not loaded) passes; the second sees less than a normal run needs
+        calls.append(device)
+        return 1 << 40 if len(calls) % 2 else (lean + normal) // 2
+
+    monkeypatch.setattr(cli, "available_memory", free)
+    runs = {}
+    for mode in ("auto", "off", "on"):
+        out = tmp_path / mode
+        code, _, err = run_cli(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny",
+                                "--resolution", str(W), "--low-memory", mode], capsys)
+        runs[mode] = (code, err, out)
+    code, err, out = runs["off"]
+    assert code == 2 and "exceeds" in err and "--low-memory on would fit" in err and not out.exists()
+    for mode in ("auto", "on"):
+        code, err, out = runs[mode]
+        assert code == 0, err
+        plan = json.loads((out / "summary.json").read_text())["memory_plan"]
+        assert plan["low_memory"] is not None and plan["low_memory"]["head_chunk"] <= 2
+    monkeypatch.setattr(cli, "available_memory", lambda device: 1 << 40)
+    out = tmp_path / "plenty"
+    code, _, err = run_cli(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny",
+                            "--resolution", str(W)], capsys)
+    assert code == 0, err
+    assert json.loads((out / "summary.json").read_text())["memory_plan"]["low_memory"] is None
+    a, b = read_cameras_json(out / "cameras.json"), read_cameras_json(runs["auto"][2] / "cameras.json")
+    np.testing.assert_allclose(b["camera_from_world"], a["camera_from_world"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(b["intrinsics"], a["intrinsics"], rtol=1e-4)

@@ -302,7 +302,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                         + ("the camera head" if not cfg.enable_camera else "the depth head"))
     device = pick_device(args.device)
     merge = {"ga": MergeConfig(), "naive": MergeConfig.naive(), "none": MergeConfig.none()}[args.merge]
-    param_bytes = _param_bytes(cfg)  # once: both memory checks use it
+    precision = "autocast" if device.type == "cuda" else "fp32"  # what step 5 runs
 
     with tempfile.TemporaryDirectory(prefix="litevggt-") as tmp:
         # 2. inputs: names and count, and the first image's size
@@ -311,7 +311,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
         S = plan.count
         if plan.first_hw is not None and S:
             H, W = (args.resolution, args.resolution) if args.pad_mixed else processed_hw(plan.first_hw, args.resolution)
-            _check_memory(cfg, merge, S, H, W, device, param_bytes)
+            _plan_memory(cfg, merge, S, H, W, device, precision, args.low_memory, weights_loaded=False)
             need = output_bytes(S, H, W, args.conf_threshold, args.sparse_points_per_frame)
         else:
             need = 1 << 20
@@ -338,7 +338,11 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                                 f"({', '.join(f'{h}x{w}' for h, w in distinct[:4])}); pass --pad-mixed to pad them to "
                                 "one size (white borders, as upstream) or use images from one camera")
             S, _, H, W = images.shape
-            _check_memory(cfg, merge, S, H, W, device, param_bytes)  # exact sizes now; still before the run
+            # exact sizes now; still before the run
+            mem = _plan_memory(cfg, merge, S, H, W, device, precision, args.low_memory, weights_loaded=True)
+            if mem.low_memory is not None:
+                model.enable_low_memory(mem.low_memory)
+            logger.info("memory: %s%s", "low-memory mode, " if mem.low_memory is not None else "", mem.describe())
             timing["load_s"] = time.perf_counter() - t0
             bar.set_postfix_str(f"loaded {S} images")
             bar.update()
@@ -388,6 +392,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                 "colmap_format": args.colmap_format,
                 "timing_s": timing,
                 "peak_memory_mib": _peak_memory_mib(device),
+                "memory_plan": mem.to_dict(),
                 "tokens": stats.to_dict() if stats is not None else None,
                 "files": sorted(str(p.relative_to(results.staging)) for p in results.staging.rglob("*") if p.is_file())
                 + [RESULT_MARKER],
@@ -399,15 +404,38 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     return summary
 
 
-def _check_memory(cfg, merge, S: int, H: int, W: int, device, param_bytes: int) -> None:
-    from .costs import activation_bytes
+def _plan_memory(cfg, merge, S: int, H: int, W: int, device, precision: str, mode: str, weights_loaded: bool):
+    """The memory plan of a run (:mod:`litevggt.memory`), or a UserError naming the largest frame count that fits.
 
-    need = activation_bytes(cfg, S, H, W, None if merge.method == "none" else merge) + param_bytes
+    ``mode``: ``auto`` (the normal forward where it fits, else the fastest low-memory settings that
+    fit), ``on`` (low-memory always) or ``off`` (the normal forward). With the weights already on the
+    device, the free memory excludes them and so does the estimate.
+    """
+    from .lowmem import LowMemoryConfig
+    from .memory import GIB, estimate, largest_fitting_frames, plan_low_memory
+
+    m = None if merge.method == "none" else merge
     free = available_memory(device)
-    if free is not None and need > free:
-        raise UserError(f"estimated peak memory {need / 2**30:.1f} GiB for {S} frames at {H}x{W} exceeds the "
-                        f"{free / 2**30:.1f} GiB free on {device}; use --max-frames, --stride, a lower --resolution "
-                        "or --merge ga")
+    include = not weights_loaded
+    normal = estimate(cfg, S, H, W, m, precision=precision, include_weights=include)
+    if free is None:  # unknown (MPS): no check; low-memory on request with its default settings
+        return normal if mode != "on" else estimate(cfg, S, H, W, m, precision=precision,
+                                                    low_memory=LowMemoryConfig(), include_weights=include)
+    if mode == "off" or (mode == "auto" and normal.peak_bytes <= free):
+        if normal.peak_bytes <= free:
+            return normal
+        hint = f"; --low-memory on would fit {largest_fitting_frames(cfg, H, W, free, m, precision=precision)} frames" \
+            if mode == "off" else ""
+    else:
+        low = plan_low_memory(cfg, S, H, W, free, m, precision=precision)
+        if low is not None:
+            return low
+        hint = ""
+    fit = largest_fitting_frames(cfg, H, W, free, m, precision=precision, low_memory=mode != "off")
+    raise UserError(f"predicted peak memory {normal.peak_bytes / GIB:.1f} GiB for {S} frames at {H}x{W} "
+                    f"({'normal forward' if mode == 'off' else 'even in low-memory mode'}) exceeds the "
+                    f"{free / GIB:.1f} GiB free on {device}; at most {fit} frames fit{hint}. Use --max-frames, "
+                    "--stride or a lower --resolution")
 
 
 def _check_fov(pose_enc, names: list[str]) -> None:
@@ -491,15 +519,6 @@ def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
     return model
 
 
-def _param_bytes(cfg) -> int:
-    import torch
-
-    from .models.vggt import VGGT
-    with torch.device("meta"):
-        m = VGGT(cfg)
-    return 4 * sum(p.numel() for p in m.parameters())
-
-
 def _peak_memory_mib(device) -> float:
     import resource
 
@@ -572,7 +591,8 @@ def demo(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
         write_image_folder(scene, scene_dir)
         ns = argparse.Namespace(**vars(args))
         ns.input = str(scene_dir / "frame_*.png")  # only the frames, not the ground-truth files beside them
-        for k, v in dict(stride=1, max_frames=None, merge="ga", fp8="off", no_points_head=False, pad_mixed=False).items():
+        for k, v in dict(stride=1, max_frames=None, merge="ga", fp8="off", no_points_head=False, pad_mixed=False,
+                         low_memory="auto").items():
             if not hasattr(ns, k):
                 setattr(ns, k, v)
         ns.resolution = res
@@ -715,6 +735,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-frames", type=_int_at_least(1))
     r.add_argument("--stride", type=_int_at_least(1), default=1)
     r.add_argument("--no-points-head", action="store_true", help="skip the point head (points come from depth)")
+    r.add_argument("--low-memory", default="auto", choices=["auto", "on", "off"],
+                   help="chunked inference with compact taps (see litevggt.lowmem): auto (default) uses it only "
+                        "when the normal forward is predicted not to fit the free memory")
     r.add_argument("--pad-mixed", action="store_true", help="pad images of different aspect ratios to one size")
     d = sub.add_parser("demo", help="reconstruct the bundled default scene", parents=[glob])
     common(d)

@@ -1,7 +1,7 @@
 """Analytic cost model of a VGGT forward pass: FLOPs and memory traffic per stage.
 
 Used by the benchmark to print, next to each measured speedup, the speedup that the token counts
-allow, and by the command line to estimate peak memory before running.
+allow. Peak memory is :mod:`litevggt.memory`'s.
 
 Per transformer block over ``n`` sequences of ``L`` tokens, width C, MLP ratio r:
 
@@ -152,20 +152,3 @@ def forward_cost(cfg: VGGTConfig, frames: int, height: int, width: int, merge: M
         heads += block_cost(B, S, 2 * C, cfg.camera.mlp_ratio, dtype_bytes)
     out.stages["heads"] = heads
     return out
-
-
-def activation_bytes(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeConfig | None = None,
-                     batch: int = 1, dtype_bytes: int = 4) -> int:
-    """Rough peak of live activations in inference (weights not included): kept layers + the widest
-    block temporaries + one DPT chunk. Used to refuse runs that cannot fit before they start."""
-    p = cfg.patch_size
-    h, w = height // p, width // p
-    P = cfg.patch_start_idx + h * w
-    N = batch * frames * P
-    C = cfg.embed_dim
-    kept = N * 2 * C * dtype_bytes * len(cfg.kept_layers)
-    block = N * C * dtype_bytes * (4 + cfg.mlp_ratio + 3)  # x, norm, qkv (3C), MLP hidden
-    chunk = min(frames, cfg.frames_chunk_size) * batch
-    f = cfg.dpt.features
-    dpt = chunk * (8 * h) * (8 * w) * f * dtype_bytes * 3 + chunk * height * width * (f // 2) * dtype_bytes * 3
-    return int(kept + block + dpt)

@@ -6,6 +6,8 @@ tokens destinations, the plan recomputed every 6 global layers (0, 6, 12, 18) an
 with one change of order that makes every plan constant-size (``protection="anchors_first"``: the
 cell destinations are picked before the protected tokens, so a cell is never left without one).
 ``MergeConfig.paper()`` is the paper's order exactly (``protection="protect_first"``).
+``MergeConfig.official()`` (method ``"official"``) reproduces the official code's plans token for
+token, bugs included (:mod:`litevggt.merge.official`): use it with the official checkpoint only.
 
 Layer indices here are *global-attention* layer indices (0 .. depth-1 of the aggregator's global
 blocks), not block indices of the whole aggregator.
@@ -28,11 +30,15 @@ class MethodSpec:
     anchor_key: str | None  # how a cell's destination is chosen: "score" (lowest GA) | "random"
     redraw_partition: bool  # a new partition at every plan (random anchors), not once per forward
     draws: bool  # needs a random generator
+    official_compatible: bool = False  # the official code's GA map, partition, matching and unmerge,
+    # bugs included (merge/official.py), for the official checkpoint
 
 
 METHODS: dict[str, MethodSpec] = {
     "ga": MethodSpec(merges=True, uses_scores=True, protects=True, anchor_key="score", redraw_partition=False,
                      draws=False),
+    "official": MethodSpec(merges=True, uses_scores=True, protects=True, anchor_key="score", redraw_partition=False,
+                           draws=False, official_compatible=True),
     "naive": MethodSpec(merges=True, uses_scores=False, protects=False, anchor_key="random", redraw_partition=True,
                         draws=True),
     "none": MethodSpec(merges=False, uses_scores=False, protects=False, anchor_key=None, redraw_partition=False,
@@ -58,7 +64,10 @@ class MergeConfig:
     """How (and whether) global attention merges tokens.
 
     Attributes:
-        method: ``"ga"`` (the paper: GA-guided protection and anchors), ``"naive"`` (a uniformly
+        method: ``"ga"`` (the paper: GA-guided protection and anchors), ``"official"`` (the
+            official code's plans, bugs included, for the official checkpoint; see
+            :mod:`litevggt.merge.official`: ``protection`` does not apply, ``specials_absorb``,
+            ``matching`` and ``frame_window`` must keep their defaults), ``"naive"`` (a uniformly
             random destination per cell, no protection; the baseline of section 3.2) or ``"none"``
             (no merging; the model equals vanilla VGGT).
         grad_weight: weight alpha of the normalised Sobel-gradient map in the GA map (official: 0.7).
@@ -170,6 +179,12 @@ class MergeConfig:
                f"MergeConfig.protection must be 'protect_first' or 'anchors_first'; got {self.protection!r}")
         _check(self.frame_window is None or (_is_int(self.frame_window) and self.frame_window >= 0),
                f"MergeConfig.frame_window must be None (all frames) or an int >= 0; got {self.frame_window!r}")
+        if self.spec.official_compatible:
+            unsupported = {"specials_absorb": (self.specials_absorb, True), "matching": (self.matching, "cosine"),
+                           "frame_window": (self.frame_window, None)}
+            for name, (value, official) in unsupported.items():
+                _check(value == official, f"MergeConfig.{name} must be {official!r} with method 'official' (the "
+                       f"official code has no such option); got {value!r}")
 
     # ------------------------------------------------------------------ derived
     @property
@@ -201,8 +216,11 @@ class MergeConfig:
         """Protected patch tokens per frame: ``floor(protect_ratio * num_patches)``.
 
         A relative epsilon keeps the floor exact where the product is an integer in exact
-        arithmetic (0.29 * 100 is 28.999999999999996 in floats).
+        arithmetic (0.29 * 100 is 28.999999999999996 in floats). Method ``"official"``: the
+        official ``max(1, int(num_patches * protect_ratio))``, no epsilon.
         """
+        if self.spec.official_compatible:
+            return max(1, int(num_patches * self.protect_ratio))
         return int(math.floor(self.effective_protect_ratio * num_patches * (1 + 1e-12)))
 
     def merges_at(self, layer: int) -> bool:
@@ -236,8 +254,11 @@ class MergeConfig:
 
     @classmethod
     def official(cls, **overrides: Any) -> "MergeConfig":
-        """As the official code: plan recomputed at global layers 0, 6, 15, 20, protection first."""
-        return cls(**{"recompute_layers": (0, 6, 15, 20), "protection": "protect_first", **overrides})
+        """The official code's plans, token for token (method ``"official"``, bugs included; see
+        :mod:`litevggt.merge.official`), recomputed at global layers 0, 6, 15, 20: for the official
+        (Transformer-Engine) LiteVGGT checkpoint, which was fine-tuned with them."""
+        return cls(**{"method": "official", "recompute_layers": (0, 6, 15, 20), "protection": "protect_first",
+                      **overrides})
 
     @classmethod
     def every_layer(cls, **overrides: Any) -> "MergeConfig":

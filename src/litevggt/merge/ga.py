@@ -4,12 +4,17 @@
 token, vectorised over all B*S frames. Scores only rank tokens, so every map here is computed in at
 least float32 (half-precision inputs give float32 maps) and follows the inputs' device.
 
-Differences from the official code, on purpose:
+Differences from the official code, on purpose (the full list, plans included, is in the README,
+"Official-compatible plans"; :mod:`litevggt.merge.official` reproduces the official map):
 - Sobel borders use edge-replicate padding of the gradient (zero padding invents edges along the
   image border, so protection piled up there); see `gradient_map`.
-- The variance projection is a fixed matrix drawn from an explicit, seeded generator (the official
-  one is unseeded, so the GA map changed from run to run).
-- The official final exponent (score ** 1.4) is dropped: it is monotone and does not change rankings.
+- The variance projection is a fixed Gaussian matrix drawn from an explicit, seeded generator (the
+  official one is orthogonal, drawn from the global RNG).
+- The variance windows are replicate-padded and averaged over channels (official: border windows over
+  the pixels inside, summed over channels); the images are in [0, 1] and the tokens are the first
+  global block's input (official: ImageNet-normalised bf16 images, bf16 DINO tokens).
+- The official final exponent (score ** 1.4) and bf16 cast are dropped: the exponent is monotone and
+  does not change rankings; the cast creates ties.
 """
 
 from __future__ import annotations

@@ -94,6 +94,8 @@ class Partition:
     min_kept: int  # min over items of kept_len (padding exists iff min_kept < K)
     max_absorbers: int = -1  # the largest absorber count over items (known on the host); -1: unknown
     uniform: bool = False  # every item has the same slots and absorbers: no padding, no mask
+    official: bool = False  # an official-compatible partition (merge/official.py): slots in the official
+    # order, kept_idx not increasing, protected destinations in two slots
 
     @property
     def batch_size(self) -> int:
@@ -148,12 +150,18 @@ class MergePlan:
             tokens, its destination's slot for sources.
         sizes: [B, K] long, tokens per slot (0 for padding).
         flat_assign: [B*N] long, ``assign`` offset by ``b * K``: the single index of merge/unmerge.
+        extra_pos, extra_slot: [E] long or None: further (flat position, flat slot) pairs that merge
+            adds (counted in ``sizes``), for tokens that enter attention twice (official-compatible
+            plans: a protected destination feeds its destination slot, while ``assign`` and unmerge
+            use its protected slot). None for every other plan.
     """
 
     partition: Partition
     assign: torch.Tensor
     sizes: torch.Tensor
     flat_assign: torch.Tensor
+    extra_pos: torch.Tensor | None = None
+    extra_slot: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -224,7 +232,8 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
     that at grid sizes not divisible by the stride the partial cells are smaller, down to 1x1);
     otherwise it is an upper bound and ``Partition.kept_len`` holds the exact count per item. With
     ``protection="anchors_first"`` it is always exact (and the partition needs no host sync).
-    Method ``"none"`` gives ``S * (T + Hp*Wp)``.
+    Method ``"none"`` gives ``S * (T + Hp*Wp)``; method ``"official"`` the official slot count
+    (:func:`litevggt.merge.official.count_kept`, duplicated protected slots included).
 
     Args:
         num_frames: S.
@@ -238,6 +247,10 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
     HW = Hp * Wp
     if not cfg.enabled:
         return S * (T + HW)
+    if cfg.spec.official_compatible:
+        from .official import count_kept as official_count_kept
+
+        return official_count_kept(S, T, (Hp, Wp), cfg)
     sr, sc = cfg.anchor_stride
     cells = math.ceil(Hp / sr) * math.ceil(Wp / sc)
     k = cfg.num_protected(HW)
@@ -325,6 +338,9 @@ def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeCon
     """
     if not cfg.enabled:
         raise ValueError("MergeConfig.method 'none' builds no partition; got method='none'")
+    if cfg.spec.official_compatible:
+        raise ValueError("MergeConfig.method 'official' partitions and matches in one step; use "
+                         "litevggt.merge.official.build_official_plan (or build_plan / ForwardPlans)")
     if not (isinstance(num_special, int) and num_special >= 0):
         raise ValueError(f"num_special must be an int >= 0; got {num_special!r}")
     if scores is not None:
@@ -517,6 +533,8 @@ def merge(plan: MergePlan, x: torch.Tensor) -> torch.Tensor:
     flat = x.reshape(B * N, -1).to(acc)  # [B*N, F]
     out = torch.zeros(B * K, flat.shape[1], dtype=acc, device=x.device)  # [B*K, F]
     out = out.index_add(0, plan.flat_assign, flat)  # [B*K, F]
+    if plan.extra_pos is not None:  # tokens in a second slot (official-compatible plans)
+        out = out.index_add(0, plan.extra_slot, flat.index_select(0, plan.extra_pos))  # [B*K, F]
     out = out / plan.sizes.reshape(B * K, 1).clamp_min(1).to(acc)
     return out.to(x.dtype).view(B, K, *feat)  # [B, K, ...]
 
@@ -608,6 +626,11 @@ class ForwardPlans:
     memoised per layer, so a block recomputed in backward (activation checkpointing) gets the very
     plan of its forward. Plans are built without autograd: they are indices and counts.
 
+    Method ``"official"`` (``MergeConfig.official()``) builds official-compatible plans instead
+    (:mod:`litevggt.merge.official`): the official GA map from the normalised bf16 images and the
+    patch-embed tokens (handed over by the aggregator through :meth:`offer_patch_tokens`), and the
+    whole official plan rebuilt at every plan layer, as the official code does.
+
     Args:
         cfg: the merge configuration.
         images: [B, S, 3, H, W] in [0, 1], the aggregator's input.
@@ -639,6 +662,22 @@ class ForwardPlans:
         self.current: MergePlan | None = None
         self.stats = ForwardStats(total_tokens=S * (num_special + self.grid[0] * self.grid[1]))
         self._slots: dict[int, int] = {}
+        self.patch_tokens: torch.Tensor | None = None  # official-compatible GA map input, until used
+
+    def offer_patch_tokens(self, tokens: torch.Tensor) -> None:
+        """The aggregator's patch-embed output, before any block: the official GA map reads it
+        (kept only for official-compatible plans, and dropped once the GA map is built).
+
+        Args:
+            tokens: [B*S, Hp*Wp, C] or [B, S, Hp*Wp, C].
+        """
+        if not self.cfg.spec.official_compatible or self.scores is not None:
+            return
+        HW = self.grid[0] * self.grid[1]
+        if tokens.dim() not in (3, 4) or tokens.numel() != self.B * self.S * HW * tokens.shape[-1]:
+            raise ValueError(f"patch tokens must be [B*S, Hp*Wp, C] with B*S={self.B}*{self.S}, "
+                             f"Hp*Wp={self.grid[0]}*{self.grid[1]}; got {tuple(tokens.shape)}")
+        self.patch_tokens = tokens.detach().reshape(self.B, self.S, HW, tokens.shape[-1])  # [B, S, Hp*Wp, C]
 
     def _check_metric(self, metric: torch.Tensor) -> None:
         P = self.num_special + self.grid[0] * self.grid[1]
@@ -677,6 +716,10 @@ class ForwardPlans:
         t0 = time.perf_counter()
         B, N, C = metric.shape
         Hp, Wp = self.grid
+        if cfg.spec.official_compatible:
+            plan = self._build_official(metric)
+            self.stats.plan_time_s += time.perf_counter() - t0
+            return plan
         if cfg.uses_scores and self.scores is None:  # once per forward
             patch = metric.view(B, self.S, -1, C)[:, :, self.num_special:]  # [B, S, Hp*Wp, C]
             self.scores = ga_map(self.images, patch, cfg, self.proj, patch_size=self.patch_size)  # [B, S, Hp, Wp]
@@ -686,6 +729,19 @@ class ForwardPlans:
         plan = match(self.partition, metric, cfg, self.generator)
         self.stats.plan_time_s += time.perf_counter() - t0
         return plan
+
+    def _build_official(self, metric: torch.Tensor) -> MergePlan:
+        from . import official
+
+        if self.scores is None:  # once per forward
+            tokens = self.patch_tokens
+            if tokens is None:
+                tokens = official.ga_tokens_fallback(metric, self.S, self.num_special)
+            proj = official.projection_for(self.proj, tokens.shape[-1], self.cfg, tokens.device)
+            self.scores = official.official_ga_map(official.normalize_images(self.images), tokens, proj, self.cfg,
+                                                   patch_size=self.patch_size)  # [B, S, Hp, Wp] bf16
+            self.patch_tokens = None
+        return official.build_official_plan(self.scores, metric, self.num_special, self.cfg)
 
 
 def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_size: int,
@@ -713,7 +769,10 @@ def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_si
     if metric is not None and (metric.dim() != 3 or metric.shape[:2] != x.shape[:2]):
         raise ValueError(f"metric must be [B, N, C'] like x {tuple(x.shape[:2])}; got {tuple(metric.shape)}")
     with torch.no_grad():
-        if cfg.uses_scores:
+        if cfg.spec.official_compatible:  # the official GA map reads x's patch tokens here
+            B, N, C = x.shape
+            plans.offer_patch_tokens(x.view(B, plans.S, -1, C)[:, :, num_special:])
+        elif cfg.uses_scores:
             B, N, C = x.shape
             plans.scores = ga_map(images, x.view(B, plans.S, -1, C)[:, :, num_special:], cfg, proj,
                                   patch_size=patch_size)
