@@ -53,7 +53,9 @@ def merge_variants() -> Dict[str, Optional[MergeConfig]]:
     return {
         "vanilla": None, "vggt_star": None, "naive": MergeConfig.naive(), "ga_every_layer": MergeConfig.every_layer(),
         "lite": MergeConfig(), "lite_paper_order": MergeConfig.paper(),
-        "official_schedule": MergeConfig.official(), "random_destinations": MergeConfig(matching="random"),
+        # the official code's schedule on the paper's plans (MergeConfig.official() is now the official plans)
+        "official_schedule": MergeConfig.paper(recompute_layers=(0, 6, 15, 20)),
+        "random_destinations": MergeConfig(matching="random"),
         "size_weighted": MergeConfig(size_weighted=True),
     }
 

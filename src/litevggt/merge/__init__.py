@@ -4,6 +4,8 @@
 - :mod:`~litevggt.merge.ga`: the GA map (Sobel gradient + pooled token variance);
 - :mod:`~litevggt.merge.plan`: partition, matching, merge/unmerge over a :class:`MergePlan`, and
   :class:`ForwardPlans`, the one pipeline that builds and caches the plans of a forward;
+- :mod:`~litevggt.merge.official`: official-compatible GA map and plans (``MergeConfig.official()``),
+  the official code reproduced token for token, for the official checkpoint;
 - :mod:`~litevggt.merge.attention`: global attention over merged tokens;
 - :mod:`~litevggt.merge.patch`: the adapter (``patch`` / ``unpatch``) for VGGT-structured models.
 """
