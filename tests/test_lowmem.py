@@ -43,6 +43,7 @@ MERGES = {
     "size_weighted": MergeConfig(size_weighted=True),
     "naive": MergeConfig.naive(),
     "no_cache": MergeConfig(recompute_layers=None),
+    "official": MergeConfig.official(recompute_layers=(0, 2)),  # duplicated slots, the DINO-token GA map
 }
 
 

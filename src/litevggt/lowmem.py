@@ -165,6 +165,11 @@ def aggregator_forward(agg: nn.Module, images: Tensor, keep_all_layers: bool | N
         x[:, s0:s1] = tok
         del tok
     assert x is not None and store is not None
+    from .merge.patch import _CTX_ATTR
+
+    ctx = getattr(agg.global_blocks[0], _CTX_ATTR, None) if len(agg.global_blocks) else None
+    if ctx is not None and ctx.cfg.spec.official_compatible:  # the official GA map reads the patch-embed tokens
+        ctx.offer_patch_tokens(x[:, :, T:].clone())  # a copy: the blocks update x in place
     pos = patch_positions(S, (h, w), T, device) if agg.rope is not None else None  # [S, P, 2]
     pos_global = None if pos is None else pos.reshape(1, N, 2).expand(B, N, 2)
 
@@ -265,8 +270,10 @@ def _merged_attention_chunked(block: nn.Module, x: Tensor, pos: Tensor | None, p
     attn = block.attn
     h = attn.num_heads
     K = plan.num_slots
-    assign = plan.assign  # [B, N] the slot of every token
-    offs = (torch.arange(B, device=assign.device) * K)[:, None]  # [B, 1]
+    flat_assign = plan.flat_assign.view(B, N)  # [B, N] the flat slot (b * K + slot) of every token
+    extra = None
+    if plan.extra_pos is not None:  # tokens that also feed a second slot (official-compatible plans)
+        extra = (plan.extra_pos // N, plan.extra_pos % N, plan.extra_slot)  # item, position, flat slot
     sums: list[Tensor] = []
     dtype = x.dtype
     for a, b in _chunks(N, lm.token_chunk):
@@ -275,10 +282,17 @@ def _merged_attention_chunked(block: nn.Module, x: Tensor, pos: Tensor | None, p
             dtype = parts[0].dtype
             acc = plan_mod._acc_dtype(dtype)
             sums = [torch.zeros(B * K, C, dtype=acc, device=x.device) for _ in range(3)]
-        idx = (assign[:, a:b] + offs).reshape(-1)  # [B*c]
-        for s, t in zip(sums, parts):
-            s.index_add_(0, idx, t.transpose(1, 2).reshape(B * (b - a), C).to(s.dtype))
-        del parts
+        idx = flat_assign[:, a:b].reshape(-1)  # [B*c]
+        rows = [t.transpose(1, 2).reshape(B * (b - a), C).to(sums[0].dtype) for t in parts]  # 3 x [B*c, C]
+        for s, t in zip(sums, rows):
+            s.index_add_(0, idx, t)
+        if extra is not None:
+            item, n, slot = extra
+            inside = (n >= a) & (n < b)
+            src = item[inside] * (b - a) + (n[inside] - a)  # rows of this chunk
+            for s, t in zip(sums, rows):
+                s.index_add_(0, slot[inside], t.index_select(0, src))
+        del parts, rows
     sizes = plan.sizes.reshape(B * K, 1).clamp_min(1)
     merged = []
     while sums:  # one float32 sum freed per cast
@@ -304,5 +318,5 @@ def _merged_attention_chunked(block: nn.Module, x: Tensor, pos: Tensor | None, p
     del km, vm
     flat_out = out.view(B * K, C)
     for a, b in _chunks(N, lm.token_chunk):
-        idx = (assign[:, a:b] + offs).reshape(-1)
+        idx = flat_assign[:, a:b].reshape(-1)
         x[:, a:b] = x[:, a:b] + block.ls1(flat_out.index_select(0, idx).view(B, b - a, C))

@@ -1,0 +1,204 @@
+#!/usr/bin/env python
+"""Peak memory and time of the low-memory forward (litevggt.lowmem) against the normal one, measured
+on this machine, next to the memory planner's predictions (litevggt.memory); and the planner's
+predictions for VGGT-1B at 518x392.
+
+Every variant runs in a fresh process (peak RSS is per process: ``/proc/self/clear_refs`` resets the
+high-water mark after the model and the images exist, so the growth is the forward's own). Two
+scopes: the aggregator alone (what low-memory mode changes: blocks and taps) and the whole model
+(heads and their dense outputs included). Times are the aggregator's, best of ``--repeats`` warm
+calls, variants interleaved; quote ratios, not seconds.
+
+    python scripts/bench_memory.py                          # cpu preset, 384 frames (minutes)
+    python scripts/bench_memory.py --frames 64 --out /tmp/m.json   # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+VARIANTS = {
+    # name: (merge, low-memory settings or None)
+    "vggt_star": ("none", None),
+    "vggt_star_low": ("none", {}),
+    "lite": ("ga", None),
+    "lite_low": ("ga", {}),
+    "lite_low_bf16": ("ga", {"tap_dtype": "bfloat16"}),
+}
+
+
+def _hwm_kib() -> tuple[int, int]:
+    vals = {}
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(("VmHWM:", "VmRSS:")):
+            k, v = line.split(":")
+            vals[k] = int(v.split()[0])
+    return vals["VmRSS"], vals["VmHWM"]
+
+
+def child(args) -> None:
+    import torch
+
+    import litevggt
+    from litevggt import MergeConfig
+    from litevggt.bench import PRESETS
+    from litevggt.testing import randomize_weights
+
+    torch.set_num_threads(args.threads)
+    make_cfg, _, _ = PRESETS[args.preset]
+    cfg = make_cfg()
+    merge_name, lm = VARIANTS[args.child]
+    merge = None if merge_name == "none" else MergeConfig()
+    model = litevggt.VGGT(cfg) if merge is None else litevggt.LiteVGGT(cfg, merge)
+    randomize_weights(model, 0).eval()
+    if lm is not None:
+        kw = dict(lm)
+        if "tap_dtype" in kw:
+            kw["tap_dtype"] = getattr(torch, kw["tap_dtype"])
+        model.enable_low_memory(**kw)
+    images = torch.rand(1, args.frames, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
+    run = (lambda: model.aggregator(images)) if args.scope == "aggregator" else (lambda: model(images))
+    with torch.inference_mode():
+        Path("/proc/self/clear_refs").write_text("5")
+        rss0, _ = _hwm_kib()
+        t0 = time.perf_counter()
+        out = run()
+        first_s = time.perf_counter() - t0
+        _, hwm = _hwm_kib()
+        if args.scope == "aggregator":
+            taps = [t for t in out[0] if t is not None]
+            check = float(sum(t.double().sum() for t in taps))
+        else:
+            check = float(out["depth"].double().sum())
+        del out
+        times = []
+        for _ in range(args.repeats if args.scope == "aggregator" else 0):
+            t0 = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - t0)
+    print(json.dumps({"growth_bytes": (hwm - rss0) * 1024, "rss_before_bytes": rss0 * 1024, "first_s": first_s,
+                      "times_s": times, "checksum": check}))
+
+
+def predictions(args) -> dict:
+    import torch
+
+    from litevggt import MergeConfig, VGGTConfig
+    from litevggt.bench import PRESETS
+    from litevggt.lowmem import LowMemoryConfig
+    from litevggt.memory import GIB, estimate, plan_low_memory
+
+    make_cfg, _, _ = PRESETS[args.preset]
+    cfg = make_cfg()
+    here = {}
+    for name, (merge_name, lm) in VARIANTS.items():
+        merge = None if merge_name == "none" else MergeConfig()
+        low = None
+        if lm is not None:
+            kw = dict(lm)
+            if "tap_dtype" in kw:
+                kw["tap_dtype"] = getattr(torch, kw["tap_dtype"])
+            low = LowMemoryConfig(**kw)
+        e = estimate(cfg, args.frames, args.size, args.size, merge, low_memory=low)
+        fixed = e.parts.get("weights", 0) + e.parts.get("images", 0)  # resident before the forward
+        agg = e.phases["aggregator"] - fixed
+        full = e.peak_bytes - fixed
+        here[name] = {"aggregator_bytes": agg, "full_bytes": full, "phase": e.phase, "parts": e.parts}
+    big = VGGTConfig(enable_track=False)
+    table = {}
+    for S in (100, 200, 500, 1000, 2000):
+        row = {
+            "upstream_vggt": estimate(big, S, 392, 518, None, precision="autocast", keep_all_layers=True),
+            "vggt_star": estimate(big, S, 392, 518, None, precision="autocast"),
+            "lite": estimate(big, S, 392, 518, MergeConfig(), precision="autocast"),
+            "lite_low_device": estimate(big, S, 392, 518, MergeConfig(), precision="bf16",
+                                        low_memory=LowMemoryConfig(head_chunk=1, offload_outputs=True)),
+            "lite_low_offload": estimate(big, S, 392, 518, MergeConfig(), precision="bf16",
+                                         low_memory=LowMemoryConfig(head_chunk=1, taps="cpu", offload_outputs=True)),
+            "vggt_star_low_device": estimate(big, S, 392, 518, None, precision="bf16",
+                                             low_memory=LowMemoryConfig(head_chunk=1, offload_outputs=True)),
+        }
+        table[S] = {k: {"peak_gib": v.peak_gib, "phase": v.phase, "host_gib": v.host_bytes / GIB}
+                    for k, v in row.items()}
+        fit = plan_low_memory(big, S, 392, 518, 24 * GIB, MergeConfig(), precision="bf16")
+        table[S]["planner_24gib"] = None if fit is None else {"peak_gib": fit.peak_gib,
+                                                              "settings": fit.low_memory.to_dict()}
+    return {"cpu_preset": here, "vggt_1b_518x392": table}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--frames", type=int, default=384)
+    ap.add_argument("--size", type=int, default=112)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--out", default="benchmarks/memory_cpu.json")
+    ap.add_argument("--child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
+    ap.add_argument("--scope", choices=["aggregator", "full"], default="aggregator", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        child(args)
+        return 0
+    results: dict = {name: {} for name in VARIANTS}
+    for scope in ("aggregator", "full"):
+        for name in VARIANTS:
+            cmd = [sys.executable, __file__, "--child", name, "--scope", scope, "--preset", args.preset,
+                   "--frames", str(args.frames), "--size", str(args.size), "--threads", str(args.threads),
+                   "--repeats", str(args.repeats)]
+            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+            res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if res.returncode:
+                raise SystemExit(f"{name}/{scope} failed:\n{res.stderr}")
+            results[name][scope] = json.loads(res.stdout.strip().splitlines()[-1])
+            print(name, scope, results[name][scope], flush=True)
+    pred = predictions(args)
+    rows = {}
+    for name, r in results.items():
+        p = pred["cpu_preset"][name]
+        agg, full = r["aggregator"], r["full"]
+        rows[name] = {
+            "aggregator_peak_mib": agg["growth_bytes"] / 2 ** 20,
+            "aggregator_predicted_mib": p["aggregator_bytes"] / 2 ** 20,
+            "full_peak_mib": full["growth_bytes"] / 2 ** 20,
+            "full_predicted_mib": p["full_bytes"] / 2 ** 20,
+            "aggregator_time_s": min(agg["times_s"]) if agg["times_s"] else agg["first_s"],
+            "checksum_aggregator": agg["checksum"], "checksum_depth": full["checksum"],
+        }
+    base, lite = rows["vggt_star"], rows["lite"]
+    for name, r in rows.items():
+        r["aggregator_peak_vs_vggt_star"] = r["aggregator_peak_mib"] / base["aggregator_peak_mib"]
+        r["full_peak_vs_vggt_star"] = r["full_peak_mib"] / base["full_peak_mib"]
+        ref = lite if name.startswith("lite") else base
+        r["time_vs_normal"] = r["aggregator_time_s"] / ref["aggregator_time_s"]
+        r["aggregator_prediction_error"] = r["aggregator_predicted_mib"] / r["aggregator_peak_mib"] - 1
+        r["full_prediction_error"] = r["full_predicted_mib"] / r["full_peak_mib"] - 1
+    import torch
+
+    record = {
+        "command": "python scripts/bench_memory.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__,
+        "machine": {"platform": platform.platform(), "threads": args.threads},
+        "input": {"preset": args.preset, "frames": args.frames, "size": args.size},
+        "results": rows, "predictions": pred,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    from litevggt.io import atomic_write_json
+
+    atomic_write_json(Path(args.out), record)
+    for name, r in rows.items():
+        print(f"{name:15s} agg {r['aggregator_peak_mib']:7.1f} MiB (pred {r['aggregator_predicted_mib']:7.1f}, "
+              f"x{r['aggregator_peak_vs_vggt_star']:.2f} of VGGT*)  full {r['full_peak_mib']:7.1f} MiB "
+              f"(pred {r['full_predicted_mib']:7.1f}, x{r['full_peak_vs_vggt_star']:.2f})  time x{r['time_vs_normal']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
