@@ -218,3 +218,25 @@ def test_cli_low_memory_auto_on_off(scene_dir, tmp_path, capsys, monkeypatch):
     a, b = read_cameras_json(out / "cameras.json"), read_cameras_json(runs["auto"][2] / "cameras.json")
     np.testing.assert_allclose(b["camera_from_world"], a["camera_from_world"], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(b["intrinsics"], a["intrinsics"], rtol=1e-4)
+
+
+def test_eval_runner_switches_to_low_memory_per_scene(monkeypatch):
+    """The evaluation plans each scene's memory: with too little free memory for a normal forward it runs the
+    low-memory one and gets the same predictions."""
+    import litevggt.runtime as runtime
+    from litevggt.eval.runner import _memory_plan, _predict
+    from litevggt.memory import estimate
+
+    model = _model(MergeConfig())
+    images = torch.rand(4, 3, 56, 70, generator=torch.Generator().manual_seed(5))
+    ref = _predict(model, images, torch.device("cpu"), "depth")
+    normal = estimate(model.config, 4, 56, 70, MergeConfig(), include_weights=False).peak_bytes
+    lean = estimate(model.config, 4, 56, 70, MergeConfig(), include_weights=False,
+                    low_memory=LowMemoryConfig(head_chunk=1)).peak_bytes
+    monkeypatch.setattr(runtime, "available_memory", lambda device: (normal + lean) // 2)
+    plan = _memory_plan(model, images, torch.device("cpu"), "auto")
+    assert plan["low_memory"] is not None and model.low_memory is not None
+    low = _predict(model, images, torch.device("cpu"), "depth")
+    assert _rel(torch.as_tensor(low["depth"]), torch.as_tensor(ref["depth"])) <= 1e-5
+    monkeypatch.setattr(runtime, "available_memory", lambda device: 1 << 40)
+    assert _memory_plan(model, images, torch.device("cpu"), "auto")["low_memory"] is None and model.low_memory is None

@@ -405,37 +405,14 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
 
 
 def _plan_memory(cfg, merge, S: int, H: int, W: int, device, precision: str, mode: str, weights_loaded: bool):
-    """The memory plan of a run (:mod:`litevggt.memory`), or a UserError naming the largest frame count that fits.
+    """:func:`litevggt.memory.choose` for this run's device; a refusal becomes a UserError."""
+    from .memory import InsufficientMemory, choose
 
-    ``mode``: ``auto`` (the normal forward where it fits, else the fastest low-memory settings that
-    fit), ``on`` (low-memory always) or ``off`` (the normal forward). With the weights already on the
-    device, the free memory excludes them and so does the estimate.
-    """
-    from .lowmem import LowMemoryConfig
-    from .memory import GIB, estimate, largest_fitting_frames, plan_low_memory
-
-    m = None if merge.method == "none" else merge
-    free = available_memory(device)
-    include = not weights_loaded
-    normal = estimate(cfg, S, H, W, m, precision=precision, include_weights=include)
-    if free is None:  # unknown (MPS): no check; low-memory on request with its default settings
-        return normal if mode != "on" else estimate(cfg, S, H, W, m, precision=precision,
-                                                    low_memory=LowMemoryConfig(), include_weights=include)
-    if mode == "off" or (mode == "auto" and normal.peak_bytes <= free):
-        if normal.peak_bytes <= free:
-            return normal
-        hint = f"; --low-memory on would fit {largest_fitting_frames(cfg, H, W, free, m, precision=precision)} frames" \
-            if mode == "off" else ""
-    else:
-        low = plan_low_memory(cfg, S, H, W, free, m, precision=precision)
-        if low is not None:
-            return low
-        hint = ""
-    fit = largest_fitting_frames(cfg, H, W, free, m, precision=precision, low_memory=mode != "off")
-    raise UserError(f"predicted peak memory {normal.peak_bytes / GIB:.1f} GiB for {S} frames at {H}x{W} "
-                    f"({'normal forward' if mode == 'off' else 'even in low-memory mode'}) exceeds the "
-                    f"{free / GIB:.1f} GiB free on {device}; at most {fit} frames fit{hint}. Use --max-frames, "
-                    "--stride or a lower --resolution")
+    try:
+        return choose(cfg, S, H, W, None if merge.method == "none" else merge, available_memory(device), mode,
+                      precision=precision, include_weights=not weights_loaded, where=str(device))
+    except InsufficientMemory as e:
+        raise UserError(f"{e}. Use --max-frames, --stride or a lower --resolution") from None
 
 
 def _check_fov(pose_enc, names: list[str]) -> None:

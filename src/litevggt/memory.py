@@ -209,7 +209,7 @@ def _dtype_bytes(dtype: torch.dtype) -> int:
 def plan_low_memory(cfg: VGGTConfig, frames: int, height: int, width: int, budget_bytes: int,
                     merge: MergeConfig | None = None, batch: int = 1, *, precision: str = "fp32",
                     tap_dtype: torch.dtype | None = None, allow_offload: bool = True,
-                    base: LowMemoryConfig | None = None) -> MemoryEstimate | None:
+                    base: LowMemoryConfig | None = None, include_weights: bool = True) -> MemoryEstimate | None:
     """The fastest low-memory settings whose predicted peak fits `budget_bytes`, or None.
 
     Tried in order, each with head chunks of 8, 4, 2, 1 frames: taps and outputs on the device; taps
@@ -228,7 +228,8 @@ def plan_low_memory(cfg: VGGTConfig, frames: int, height: int, width: int, budge
         for hc in (8, 4, 2, 1):
             options.append(replace(base, taps=taps, offload_outputs=offload, head_chunk=hc))
     for lm in options:
-        est = estimate(cfg, frames, height, width, merge, batch, precision=precision, low_memory=lm)
+        est = estimate(cfg, frames, height, width, merge, batch, precision=precision, low_memory=lm,
+                       include_weights=include_weights)
         if est.peak_bytes <= budget_bytes:
             return est
     return None
@@ -236,13 +237,15 @@ def plan_low_memory(cfg: VGGTConfig, frames: int, height: int, width: int, budge
 
 def largest_fitting_frames(cfg: VGGTConfig, height: int, width: int, budget_bytes: int,
                            merge: MergeConfig | None = None, batch: int = 1, *, precision: str = "fp32",
-                           low_memory: bool = True, tap_dtype: torch.dtype | None = None) -> int:
+                           low_memory: bool = True, tap_dtype: torch.dtype | None = None,
+                           include_weights: bool = True) -> int:
     """The largest frame count that fits `budget_bytes` (0 if not even one frame does)."""
     def fits(S: int) -> bool:
         if low_memory:
             return plan_low_memory(cfg, S, height, width, budget_bytes, merge, batch, precision=precision,
-                                   tap_dtype=tap_dtype) is not None
-        return estimate(cfg, S, height, width, merge, batch, precision=precision).peak_bytes <= budget_bytes
+                                   tap_dtype=tap_dtype, include_weights=include_weights) is not None
+        return estimate(cfg, S, height, width, merge, batch, precision=precision,
+                        include_weights=include_weights).peak_bytes <= budget_bytes
 
     if not fits(1):
         return 0
@@ -255,6 +258,54 @@ def largest_fitting_frames(cfg: VGGTConfig, height: int, width: int, budget_byte
     return lo
 
 
-__all__ = ["MemoryEstimate", "PRECISIONS", "estimate", "plan_low_memory", "largest_fitting_frames",
-           "parameter_counts", "GIB"]
+class InsufficientMemory(ValueError):
+    """No mode fits the free memory; the message names the largest frame count that would."""
+
+
+MODES = ("auto", "on", "off")
+
+
+def choose(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeConfig | None, free_bytes: int | None,
+           mode: str = "auto", batch: int = 1, *, precision: str = "fp32", include_weights: bool = True,
+           where: str = "the device") -> MemoryEstimate:
+    """The memory plan of a run: the estimate whose ``low_memory`` (None or settings) to use.
+
+    Args:
+        free_bytes: free memory of the compute device (None: unknown, nothing is refused).
+        mode: ``"auto"`` (the normal forward where it fits, else the fastest low-memory settings that
+            fit), ``"on"`` (low-memory always) or ``"off"`` (the normal forward).
+        include_weights: False when the weights are on the device already (``free_bytes`` excludes them).
+
+    Raises:
+        InsufficientMemory: nothing allowed by `mode` fits; the message gives the largest frame count that does.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
+    kw = dict(precision=precision, include_weights=include_weights)
+    normal = estimate(cfg, frames, height, width, merge, batch, **kw)
+    if free_bytes is None:  # unknown (e.g. MPS): low-memory on request, with its default settings
+        return normal if mode != "on" else estimate(cfg, frames, height, width, merge, batch,
+                                                    low_memory=LowMemoryConfig(), **kw)
+    if mode != "on" and normal.peak_bytes <= free_bytes:
+        return normal
+    if mode != "off":
+        low = plan_low_memory(cfg, frames, height, width, free_bytes, merge, batch, precision=precision,
+                              include_weights=include_weights)
+        if low is not None:
+            return low
+    fit = largest_fitting_frames(cfg, height, width, free_bytes, merge, batch, precision=precision,
+                                 low_memory=mode != "off", include_weights=include_weights)
+    hint = ""
+    if mode == "off":
+        low_fit = largest_fitting_frames(cfg, height, width, free_bytes, merge, batch, precision=precision,
+                                         include_weights=include_weights)
+        hint = f"; --low-memory on would fit {low_fit} frames"
+    what = "the normal forward" if mode == "off" else "even in low-memory mode"
+    raise InsufficientMemory(f"predicted peak memory {normal.peak_bytes / GIB:.1f} GiB for {frames} frames at "
+                             f"{height}x{width} ({what}) exceeds the {free_bytes / GIB:.1f} GiB free on {where}; at "
+                             f"most {fit} frames fit{hint}")
+
+
+__all__ = ["MemoryEstimate", "PRECISIONS", "MODES", "InsufficientMemory", "estimate", "choose", "plan_low_memory",
+           "largest_fitting_frames", "parameter_counts", "GIB"]
 

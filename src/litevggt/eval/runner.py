@@ -113,6 +113,7 @@ class EvalOptions:
     restart: bool = False
     progress: bool = True
     workers: int = 1
+    low_memory: str = "auto"  # litevggt.memory.choose per scene: auto | on | off
 
     def __post_init__(self) -> None:
         if isinstance(self.methods, str):
@@ -134,6 +135,8 @@ class EvalOptions:
             raise ValueError(f"fp8 must be off, auto, te, torch or emulate; got {self.fp8!r}")
         if self.crop < 0:
             raise ValueError(f"crop must be >= 0 (0 = no crop); got {self.crop}")
+        if self.low_memory not in ("auto", "on", "off"):
+            raise ValueError(f"low_memory must be auto, on or off; got {self.low_memory!r}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -168,6 +171,26 @@ def _peak_memory_gib(device: torch.device) -> Tuple[float, str]:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2 ** 30, "cuda_max_allocated"
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2 ** 30, "process_peak_rss"
+
+
+def _memory_plan(model, images: torch.Tensor, device: torch.device, mode: str) -> Dict[str, Any]:
+    """Switch the model to the low-memory forward where this scene needs it (:func:`litevggt.memory.choose`;
+    the weights are on the device already); returns the plan for the scene's record."""
+    from ..memory import choose
+    from ..runtime import available_memory
+
+    if not hasattr(model, "enable_low_memory"):  # not a litevggt model (e.g. a test oracle): nothing to plan
+        return {"low_memory": None, "predicted_peak_gib": None}
+    S, _, H, W = images.shape
+    merge = getattr(model, "merge_config", None)
+    plan = choose(model.config, S, H, W, merge, available_memory(device), mode,
+                  precision="autocast" if device.type == "cuda" else "fp32", include_weights=False, where=str(device))
+    if plan.low_memory is not None:
+        model.enable_low_memory(plan.low_memory)
+    else:
+        model.disable_low_memory()
+    return {"low_memory": None if plan.low_memory is None else plan.low_memory.to_dict(),
+            "predicted_peak_gib": plan.peak_gib}
 
 
 @torch.no_grad()
@@ -339,7 +362,9 @@ def _protocol_tnt(scene: EvalScene, pred, opts: EvalOptions, conf_thr: float, no
 def evaluate_scene(model, scene: EvalScene, opts: EvalOptions, device: torch.device) -> Dict[str, Any]:
     """Predict one scene and score it with its dataset's protocol; returns the JSON-ready record."""
     images, infos = load_scene_images(scene, opts.resolution)
+    memory = _memory_plan(model, images, device, opts.low_memory)
     pred = _predict(model, images, device, opts.points)
+    pred["memory_plan"] = memory
     conf_thr = _resolved_conf(opts, scene.protocol)
     notes: List[str] = []
     if scene.protocol == "scannet":
@@ -356,7 +381,7 @@ def evaluate_scene(model, scene: EvalScene, opts: EvalOptions, device: torch.dev
     return {"scene": scene.name, "group": scene.group, "dataset": scene.dataset, "protocol": scene.protocol,
             "frames": scene.num_frames, "frame_ids": scene.frame_ids, "image_hw": [int(H), int(W)],
             "units": scene.units, "time_s": pred["time_s"], "peak_memory_gib": pred["peak_memory_gib"],
-            "memory_kind": pred["memory_kind"], "metrics": metrics, "pose_errors": pose, "notes": notes,
+            "memory_kind": pred["memory_kind"], "memory_plan": pred["memory_plan"], "metrics": metrics, "pose_errors": pose, "notes": notes,
             "tokens": pred["tokens"], **extra}
 
 
@@ -650,6 +675,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="CO3D frame sampling seed")
     ap.add_argument("--workers", type=int, default=1, help="KD-tree query threads")
     ap.add_argument("--restart", action="store_true", help="recompute every scene")
+    ap.add_argument("--low-memory", default="auto", choices=["auto", "on", "off"],
+                    help="chunked inference where a scene needs it (auto, default), always (on) or never (off)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (a log line per scene)")
     ap.add_argument("-v", "--verbose", action="store_true")
     ap.add_argument("--quiet", action="store_true")
@@ -674,7 +701,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             points=a.points, align=a.align, crop=a.crop, kf_every=a.kf_every, num_scenes=a.num_scenes,
             scenes=tuple(s for s in a.scenes.split(",") if s) if a.scenes else None, gt_root=a.gt_root,
             anno_dir=a.anno_dir, seed=a.seed, restart=a.restart, progress=not (a.no_progress or a.quiet),
-            workers=a.workers)
+            workers=a.workers, low_memory=a.low_memory)
         res = run_eval(opts)
     except (KeyboardInterrupt, Exception) as e:
         return exit_code(e, "litevggt eval", debug=a.debug,
