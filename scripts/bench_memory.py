@@ -31,7 +31,11 @@ VARIANTS = {
     "lite": ("ga", None),
     "lite_low": ("ga", {}),
     "lite_low_bf16": ("ga", {"tap_dtype": "bfloat16"}),
+    # for CUDA runs (on a CPU the host is the device, so these equal lite_low there)
+    "lite_low_host_outputs": ("ga", {"offload_outputs": True, "head_chunk": 1}),
+    "lite_low_offload": ("ga", {"taps": "cpu", "offload_outputs": True, "head_chunk": 1}),
 }
+CPU_VARIANTS = ("vggt_star", "vggt_star_low", "lite", "lite_low", "lite_low_bf16")
 
 
 def _hwm_kib() -> tuple[int, int]:
@@ -54,6 +58,8 @@ def child(args) -> None:
     torch.set_num_threads(args.threads)
     make_cfg, _, _ = PRESETS[args.preset]
     cfg = make_cfg()
+    device = torch.device(args.device)
+    dtype = getattr(torch, args.dtype)
     merge_name, lm = VARIANTS[args.child]
     merge = None if merge_name == "none" else MergeConfig()
     model = litevggt.VGGT(cfg) if merge is None else litevggt.LiteVGGT(cfg, merge)
@@ -63,15 +69,32 @@ def child(args) -> None:
         if "tap_dtype" in kw:
             kw["tap_dtype"] = getattr(torch, kw["tap_dtype"])
         model.enable_low_memory(**kw)
-    images = torch.rand(1, args.frames, 3, args.size, args.size, generator=torch.Generator().manual_seed(0))
+    model.to(device=device, dtype=dtype)
+    H, W = args.hw
+    images = torch.rand(1, args.frames, 3, H, W, generator=torch.Generator().manual_seed(0)).to(device, dtype)
     run = (lambda: model.aggregator(images)) if args.scope == "aggregator" else (lambda: model(images))
+    cuda = device.type == "cuda"
+
+    def sync():
+        if cuda:
+            torch.cuda.synchronize(device)
+
     with torch.inference_mode():
-        Path("/proc/self/clear_refs").write_text("5")
-        rss0, _ = _hwm_kib()
+        if cuda:
+            torch.cuda.reset_peak_memory_stats(device)
+            rss0 = torch.cuda.memory_allocated(device) // 1024
+        else:
+            Path("/proc/self/clear_refs").write_text("5")
+            rss0, _ = _hwm_kib()
         t0 = time.perf_counter()
-        out = run()
+        try:
+            out = run()
+            sync()
+        except torch.OutOfMemoryError as e:
+            print(json.dumps({"oom": str(e).splitlines()[0]}))
+            return
         first_s = time.perf_counter() - t0
-        _, hwm = _hwm_kib()
+        hwm = torch.cuda.max_memory_allocated(device) // 1024 if cuda else _hwm_kib()[1]
         if args.scope == "aggregator":
             taps = [t for t in out[0] if t is not None]
             check = float(sum(t.double().sum() for t in taps))
@@ -82,6 +105,7 @@ def child(args) -> None:
         for _ in range(args.repeats if args.scope == "aggregator" else 0):
             t0 = time.perf_counter()
             run()
+            sync()
             times.append(time.perf_counter() - t0)
     print(json.dumps({"growth_bytes": (hwm - rss0) * 1024, "rss_before_bytes": rss0 * 1024, "first_s": first_s,
                       "times_s": times, "checksum": check}))
@@ -97,8 +121,11 @@ def predictions(args) -> dict:
 
     make_cfg, _, _ = PRESETS[args.preset]
     cfg = make_cfg()
+    precision = {"float32": "fp32", "bfloat16": "bf16", "float16": "fp16"}[args.dtype]
+    H, W = args.hw
     here = {}
-    for name, (merge_name, lm) in VARIANTS.items():
+    for name in args.variants:
+        merge_name, lm = VARIANTS[name]
         merge = None if merge_name == "none" else MergeConfig()
         low = None
         if lm is not None:
@@ -106,7 +133,8 @@ def predictions(args) -> dict:
             if "tap_dtype" in kw:
                 kw["tap_dtype"] = getattr(torch, kw["tap_dtype"])
             low = LowMemoryConfig(**kw)
-        e = estimate(cfg, args.frames, args.size, args.size, merge, low_memory=low)
+        e = estimate(cfg, args.frames, H, W, merge, low_memory=low, precision=precision,
+                     on_cpu=args.device == "cpu")
         fixed = e.parts.get("weights", 0) + e.parts.get("images", 0)  # resident before the forward
         agg = e.phases["aggregator"] - fixed
         full = e.peak_bytes - fixed
@@ -130,29 +158,34 @@ def predictions(args) -> dict:
         fit = plan_low_memory(big, S, 392, 518, 24 * GIB, MergeConfig(), precision="bf16")
         table[S]["planner_24gib"] = None if fit is None else {"peak_gib": fit.peak_gib,
                                                               "settings": fit.low_memory.to_dict()}
-    return {"cpu_preset": here, "vggt_1b_518x392": table}
+    return {"measured_config": here, "vggt_1b_518x392": table}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--frames", type=int, default=384)
-    ap.add_argument("--size", type=int, default=112)
+    ap.add_argument("--size", type=int, nargs="+", default=[112], help="H [W] of the frames (default 112 112)")
+    ap.add_argument("--device", default="cpu", help="cpu | cuda (CUDA: peak allocated memory, in one process per variant)")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                    help="the model's weights and the images")
+    ap.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(CPU_VARIANTS))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/memory_cpu.json")
     ap.add_argument("--child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
     ap.add_argument("--scope", choices=["aggregator", "full"], default="aggregator", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    args.hw = (args.size[0], args.size[-1])
     if args.child:
         child(args)
         return 0
-    results: dict = {name: {} for name in VARIANTS}
+    results: dict = {name: {} for name in args.variants}
     for scope in ("aggregator", "full"):
-        for name in VARIANTS:
+        for name in args.variants:
             cmd = [sys.executable, __file__, "--child", name, "--scope", scope, "--preset", args.preset,
-                   "--frames", str(args.frames), "--size", str(args.size), "--threads", str(args.threads),
-                   "--repeats", str(args.repeats)]
+                   "--frames", str(args.frames), "--size", *map(str, args.hw), "--threads", str(args.threads),
+                   "--repeats", str(args.repeats), "--device", args.device, "--dtype", args.dtype]
             env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
             res = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if res.returncode:
@@ -162,8 +195,11 @@ def main(argv=None) -> int:
     pred = predictions(args)
     rows = {}
     for name, r in results.items():
-        p = pred["cpu_preset"][name]
+        p = pred["measured_config"][name]
         agg, full = r["aggregator"], r["full"]
+        if "oom" in agg or "oom" in full:
+            rows[name] = {"oom": agg.get("oom") or full.get("oom")}
+            continue
         rows[name] = {
             "aggregator_peak_mib": agg["growth_bytes"] / 2 ** 20,
             "aggregator_predicted_mib": p["aggregator_bytes"] / 2 ** 20,
@@ -172,8 +208,10 @@ def main(argv=None) -> int:
             "aggregator_time_s": min(agg["times_s"]) if agg["times_s"] else agg["first_s"],
             "checksum_aggregator": agg["checksum"], "checksum_depth": full["checksum"],
         }
-    base, lite = rows["vggt_star"], rows["lite"]
+    base, lite = rows.get("vggt_star", {}), rows.get("lite", {})
     for name, r in rows.items():
+        if "oom" in r or "oom" in base or "oom" in lite or not base or not lite:
+            continue
         r["aggregator_peak_vs_vggt_star"] = r["aggregator_peak_mib"] / base["aggregator_peak_mib"]
         r["full_peak_vs_vggt_star"] = r["full_peak_mib"] / base["full_peak_mib"]
         ref = lite if name.startswith("lite") else base
@@ -186,7 +224,8 @@ def main(argv=None) -> int:
         "command": "python scripts/bench_memory.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__,
         "machine": {"platform": platform.platform(), "threads": args.threads},
-        "input": {"preset": args.preset, "frames": args.frames, "size": args.size},
+        "input": {"preset": args.preset, "frames": args.frames, "hw": list(args.hw), "device": args.device,
+                  "dtype": args.dtype},
         "results": rows, "predictions": pred,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -194,6 +233,9 @@ def main(argv=None) -> int:
 
     atomic_write_json(Path(args.out), record)
     for name, r in rows.items():
+        if "time_vs_normal" not in r:
+            print(f"{name:15s} {r}")
+            continue
         print(f"{name:15s} agg {r['aggregator_peak_mib']:7.1f} MiB (pred {r['aggregator_predicted_mib']:7.1f}, "
               f"x{r['aggregator_peak_vs_vggt_star']:.2f} of VGGT*)  full {r['full_peak_mib']:7.1f} MiB "
               f"(pred {r['full_predicted_mib']:7.1f}, x{r['full_peak_vs_vggt_star']:.2f})  time x{r['time_vs_normal']:.2f}")

@@ -151,6 +151,10 @@ def test_planner_terms_and_choices():
     off = estimate(cfg, 1000, 392, 518, lite, precision="bf16",
                    low_memory=LowMemoryConfig(head_chunk=1, taps="cpu", offload_outputs=True))
     assert off.peak_bytes < low.peak_bytes < normal.peak_bytes
+    # on a CPU "offloading" moves nothing out of the device's memory, and the planner does not pretend it does
+    off_cpu = estimate(cfg, 1000, 392, 518, lite, precision="bf16", on_cpu=True,
+                       low_memory=LowMemoryConfig(head_chunk=1, taps="cpu", offload_outputs=True))
+    assert off_cpu.peak_bytes >= low.peak_bytes and off_cpu.host_bytes == 0
     assert off.host_bytes >= low.parts["taps"] > 0  # the taps moved to the host
     # merging changes the normal forward's peak little (it saves compute), the low-memory one's a lot
     star_low = estimate(cfg, 1000, 392, 518, star, precision="bf16", low_memory=LowMemoryConfig(head_chunk=1))

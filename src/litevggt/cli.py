@@ -410,7 +410,8 @@ def _plan_memory(cfg, merge, S: int, H: int, W: int, device, precision: str, mod
 
     try:
         return choose(cfg, S, H, W, None if merge.method == "none" else merge, available_memory(device), mode,
-                      precision=precision, include_weights=not weights_loaded, where=str(device))
+                      precision=precision, include_weights=not weights_loaded, on_cpu=device.type == "cpu",
+                      where=str(device))
     except InsufficientMemory as e:
         raise UserError(f"{e}. Use --max-frames, --stride or a lower --resolution") from None
 

@@ -115,7 +115,7 @@ def _dpt_chunk_bytes(cfg: VGGTConfig, frames: int, H: int, W: int) -> int:
 
 def estimate(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeConfig | None = None,
              batch: int = 1, *, precision: str = "fp32", low_memory: LowMemoryConfig | None = None,
-             keep_all_layers: bool = False, include_weights: bool = True) -> MemoryEstimate:
+             keep_all_layers: bool = False, include_weights: bool = True, on_cpu: bool = False) -> MemoryEstimate:
     """Predicted peak memory of ``model(images)`` on the compute device.
 
     Args:
@@ -126,6 +126,8 @@ def estimate(cfg: VGGTConfig, frames: int, height: int, width: int, merge: Merge
         low_memory: the low-memory settings, or None for the normal forward.
         keep_all_layers: keep every aggregator layer (upstream VGGT's behaviour).
         include_weights: count the parameters.
+        on_cpu: the compute device is the host: offloaded taps and outputs stay in the same memory
+            (added to the peak of the phases that hold them).
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {sorted(PRECISIONS)}; got {precision!r}")
@@ -194,6 +196,13 @@ def estimate(cfg: VGGTConfig, frames: int, height: int, width: int, merge: Merge
             "heads": {"weights": weights, "images": images, "stream": 0, "taps": taps_dev, "outputs": out_dev,
                       "head_temporaries": _dpt_chunk_bytes(cfg, min(S, head_chunk or S) * B, height, width)},
         }
+    if on_cpu and lm is not None:  # "offloaded" to the same memory
+        if lm.taps == "cpu":
+            for k in ("aggregator", "heads"):
+                phases[k]["taps"] = taps_all
+        if lm.offload_outputs:
+            phases["heads"]["outputs"] = outputs
+        host = 0
     totals = {k: int(sum(v.values())) for k, v in phases.items()}
     phase = max(totals, key=totals.get)
     inputs = dict(frames=S, height=height, width=width, batch=B, precision=precision, tokens=N, kept_tokens=K,
@@ -209,7 +218,8 @@ def _dtype_bytes(dtype: torch.dtype) -> int:
 def plan_low_memory(cfg: VGGTConfig, frames: int, height: int, width: int, budget_bytes: int,
                     merge: MergeConfig | None = None, batch: int = 1, *, precision: str = "fp32",
                     tap_dtype: torch.dtype | None = None, allow_offload: bool = True,
-                    base: LowMemoryConfig | None = None, include_weights: bool = True) -> MemoryEstimate | None:
+                    base: LowMemoryConfig | None = None, include_weights: bool = True,
+                    on_cpu: bool = False) -> MemoryEstimate | None:
     """The fastest low-memory settings whose predicted peak fits `budget_bytes`, or None.
 
     Tried in order, each with head chunks of 8, 4, 2, 1 frames: taps and outputs on the device; taps
@@ -223,13 +233,14 @@ def plan_low_memory(cfg: VGGTConfig, frames: int, height: int, width: int, budge
     """
     base = base or LowMemoryConfig(tap_dtype=tap_dtype)
     options = []
-    placements = [("device", False), ("device", True)] + ([("cpu", True)] if allow_offload else [])
+    placements = [("device", False)] if on_cpu else \
+        [("device", False), ("device", True)] + ([("cpu", True)] if allow_offload else [])
     for taps, offload in placements:
         for hc in (8, 4, 2, 1):
             options.append(replace(base, taps=taps, offload_outputs=offload, head_chunk=hc))
     for lm in options:
         est = estimate(cfg, frames, height, width, merge, batch, precision=precision, low_memory=lm,
-                       include_weights=include_weights)
+                       include_weights=include_weights, on_cpu=on_cpu)
         if est.peak_bytes <= budget_bytes:
             return est
     return None
@@ -238,14 +249,15 @@ def plan_low_memory(cfg: VGGTConfig, frames: int, height: int, width: int, budge
 def largest_fitting_frames(cfg: VGGTConfig, height: int, width: int, budget_bytes: int,
                            merge: MergeConfig | None = None, batch: int = 1, *, precision: str = "fp32",
                            low_memory: bool = True, tap_dtype: torch.dtype | None = None,
-                           include_weights: bool = True) -> int:
+                           include_weights: bool = True, on_cpu: bool = False) -> int:
     """The largest frame count that fits `budget_bytes` (0 if not even one frame does)."""
     def fits(S: int) -> bool:
         if low_memory:
             return plan_low_memory(cfg, S, height, width, budget_bytes, merge, batch, precision=precision,
-                                   tap_dtype=tap_dtype, include_weights=include_weights) is not None
+                                   tap_dtype=tap_dtype, include_weights=include_weights,
+                                   on_cpu=on_cpu) is not None
         return estimate(cfg, S, height, width, merge, batch, precision=precision,
-                        include_weights=include_weights).peak_bytes <= budget_bytes
+                        include_weights=include_weights, on_cpu=on_cpu).peak_bytes <= budget_bytes
 
     if not fits(1):
         return 0
@@ -267,7 +279,7 @@ MODES = ("auto", "on", "off")
 
 def choose(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeConfig | None, free_bytes: int | None,
            mode: str = "auto", batch: int = 1, *, precision: str = "fp32", include_weights: bool = True,
-           where: str = "the device") -> MemoryEstimate:
+           on_cpu: bool = False, where: str = "the device") -> MemoryEstimate:
     """The memory plan of a run: the estimate whose ``low_memory`` (None or settings) to use.
 
     Args:
@@ -281,7 +293,7 @@ def choose(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeCo
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
-    kw = dict(precision=precision, include_weights=include_weights)
+    kw = dict(precision=precision, include_weights=include_weights, on_cpu=on_cpu)
     normal = estimate(cfg, frames, height, width, merge, batch, **kw)
     if free_bytes is None:  # unknown (e.g. MPS): low-memory on request, with its default settings
         return normal if mode != "on" else estimate(cfg, frames, height, width, merge, batch,
@@ -289,16 +301,13 @@ def choose(cfg: VGGTConfig, frames: int, height: int, width: int, merge: MergeCo
     if mode != "on" and normal.peak_bytes <= free_bytes:
         return normal
     if mode != "off":
-        low = plan_low_memory(cfg, frames, height, width, free_bytes, merge, batch, precision=precision,
-                              include_weights=include_weights)
+        low = plan_low_memory(cfg, frames, height, width, free_bytes, merge, batch, **kw)
         if low is not None:
             return low
-    fit = largest_fitting_frames(cfg, height, width, free_bytes, merge, batch, precision=precision,
-                                 low_memory=mode != "off", include_weights=include_weights)
+    fit = largest_fitting_frames(cfg, height, width, free_bytes, merge, batch, low_memory=mode != "off", **kw)
     hint = ""
     if mode == "off":
-        low_fit = largest_fitting_frames(cfg, height, width, free_bytes, merge, batch, precision=precision,
-                                         include_weights=include_weights)
+        low_fit = largest_fitting_frames(cfg, height, width, free_bytes, merge, batch, **kw)
         hint = f"; --low-memory on would fit {low_fit} frames"
     what = "the normal forward" if mode == "off" else "even in low-memory mode"
     raise InsufficientMemory(f"predicted peak memory {normal.peak_bytes / GIB:.1f} GiB for {frames} frames at "

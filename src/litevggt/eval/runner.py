@@ -184,7 +184,8 @@ def _memory_plan(model, images: torch.Tensor, device: torch.device, mode: str) -
     S, _, H, W = images.shape
     merge = getattr(model, "merge_config", None)
     plan = choose(model.config, S, H, W, merge, available_memory(device), mode,
-                  precision="autocast" if device.type == "cuda" else "fp32", include_weights=False, where=str(device))
+                  precision="autocast" if device.type == "cuda" else "fp32", include_weights=False,
+                  on_cpu=device.type == "cpu", where=str(device))
     if plan.low_memory is not None:
         model.enable_low_memory(plan.low_memory)
     else:
