@@ -170,6 +170,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
                     help="the model's weights and the images")
     ap.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(CPU_VARIANTS))
+    ap.add_argument("--scopes", nargs="+", choices=["aggregator", "full"], default=["aggregator", "full"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/memory_cpu.json")
@@ -181,7 +182,7 @@ def main(argv=None) -> int:
         child(args)
         return 0
     results: dict = {name: {} for name in args.variants}
-    for scope in ("aggregator", "full"):
+    for scope in args.scopes:
         for name in args.variants:
             cmd = [sys.executable, __file__, "--child", name, "--scope", scope, "--preset", args.preset,
                    "--frames", str(args.frames), "--size", *map(str, args.hw), "--threads", str(args.threads),
@@ -196,7 +197,8 @@ def main(argv=None) -> int:
     rows = {}
     for name, r in results.items():
         p = pred["measured_config"][name]
-        agg, full = r["aggregator"], r["full"]
+        missing = {"growth_bytes": float("nan"), "times_s": [], "first_s": float("nan"), "checksum": None}
+        agg, full = r.get("aggregator", missing), r.get("full", missing)
         if "oom" in agg or "oom" in full:
             rows[name] = {"oom": agg.get("oom") or full.get("oom")}
             continue

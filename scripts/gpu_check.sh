@@ -22,3 +22,12 @@ cat "$OUT/env.txt"
 timeout 480 python -m litevggt.bench --preset vggt-1b --device cuda --dtype bfloat16 \
   --frames 100 300 1000 --repeats 2 --warmup 1 --fp8 auto --time-budget 300 \
   --out "$OUT/bench_vggt1b_cuda.json" "$@" 2>&1 | tee "$OUT/bench.log"
+# Low-memory inference (issue 14): peak allocated memory of VGGT-1B (bf16 weights, 518x392), normal forward
+# vs low-memory with taps on the device (outputs to the host) and offloaded, next to the planner's predictions.
+for S in 200 1000; do
+  V="lite_low_host_outputs lite_low_offload"
+  [ "$S" -le 200 ] && V="vggt_star lite $V"
+  timeout 240 python scripts/bench_memory.py --preset vggt-1b --device cuda --dtype bfloat16 --size 392 518 \
+    --frames "$S" --scopes full --repeats 0 --variants $V --out "$OUT/memory_vggt1b_cuda_S$S.json" \
+    2>&1 | tee "$OUT/memory_S$S.log" || echo "memory check at $S frames stopped (timeout or error)"
+done
