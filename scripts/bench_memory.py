@@ -136,7 +136,7 @@ def predictions(args) -> dict:
         e = estimate(cfg, args.frames, H, W, merge, low_memory=low, precision=precision,
                      on_cpu=args.device == "cpu")
         fixed = e.parts.get("weights", 0) + e.parts.get("images", 0)  # resident before the forward
-        agg = e.phases["aggregator"] - fixed
+        agg = max(e.phases["patch_embed"], e.phases["aggregator"]) - fixed  # the aggregator scope embeds too
         full = e.peak_bytes - fixed
         here[name] = {"aggregator_bytes": agg, "full_bytes": full, "phase": e.phase, "parts": e.parts}
     big = VGGTConfig(enable_track=False)

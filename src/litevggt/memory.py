@@ -16,8 +16,7 @@ of linear outputs and of LayerNorm outputs):
   formula for the DINO blocks);
 * low-memory forward: the stream ``U s`` (inside the last tap when it can live there), taps ``2U t``
   (``t`` = tap bytes), the merged q/k/v sums ``3 K C`` in float32 (vanilla: q, k, v ``3U``), at
-  plan layers the metric and its normalised copy ``2 U n``, and per-chunk temporaries ``token_chunk
-  * C * (2s + n + 2 r a + 6a)``;
+  plan layers the metric ``U n``, and per-chunk temporaries ``token_chunk * C * (2s + n + 2 r a + 6a)``;
 * heads: the dense outputs (depth, points and their confidences, float32; zero on the device when
   offloaded) and per head chunk of frames the DPT's full-resolution temporaries.
 
@@ -182,7 +181,7 @@ def estimate(cfg: VGGTConfig, frames: int, height: int, width: int, merge: Merge
         chunk = B * tc * C * (2 * s + n + 2 * r * a + _CHUNK_UNITS * a)
         if merge is not None:
             attn = 3 * B * K * C * 4  # q, k, v sums in float32
-            plan = 2 * U * n + B * N * 8 * 4  # metric + normalised copy + int64 plan tensors
+            plan = U * n + B * N * 8 * 4  # the metric + int64 plan tensors
             glob = max(attn, plan)
         else:
             glob = 3 * U * a

@@ -35,6 +35,9 @@ def _work_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.promote_types(dtype, torch.float32)
 
 
+_SOBEL_FRAMES = 8  # frames per full-resolution Sobel pass (bounds its temporaries; results do not depend on it)
+
+
 def gradient_map(images: torch.Tensor, patch_size: int) -> torch.Tensor:
     """Sobel gradient magnitude of the grayscale images, average-pooled to the patch grid.
 
@@ -61,20 +64,21 @@ def gradient_map(images: torch.Tensor, patch_size: int) -> torch.Tensor:
         raise ValueError(f"images must have H and W multiples of patch_size={patch_size} and >= 3; "
                          f"got {tuple(images.shape)}")
     Hp, Wp = H // patch_size, W // patch_size
-    x = images.to(_work_dtype(images.dtype)).reshape(B * S, 3, H, W)  # [B*S, 3, H, W]
+    flat = images.reshape(B * S, 3, H, W)
+    out = torch.empty(B * S, 1, Hp, Wp, dtype=_work_dtype(images.dtype), device=images.device)
     wr, wg, wb = LUMA_WEIGHTS
-    gray = wr * x[:, 0] + wg * x[:, 1] + wb * x[:, 2]  # [B*S, H, W] (slices beat einsum on CPU)
-
-    # Separable Sobel on the interior, [B*S, H-2, W-2] each.
-    vs = gray[:, :-2] + 2 * gray[:, 1:-1] + gray[:, 2:]  # vertical smoothing, [B*S, H-2, W]
-    gx = vs[:, :, 2:] - vs[:, :, :-2]  # [B*S, H-2, W-2]
-    hs = gray[:, :, :-2] + 2 * gray[:, :, 1:-1] + gray[:, :, 2:]  # horizontal smoothing, [B*S, H, W-2]
-    gy = hs[:, 2:] - hs[:, :-2]  # [B*S, H-2, W-2]
-    mag = torch.hypot(gx, gy)  # [B*S, H-2, W-2]
-    mag = F.pad(mag.unsqueeze(1), (1, 1, 1, 1), mode="replicate")  # [B*S, 1, H, W]
-
-    pooled = F.avg_pool2d(mag, patch_size)  # [B*S, 1, Hp, Wp], non-overlapping patch means
-    return pooled.view(B, S, Hp, Wp)
+    for f0 in range(0, B * S, _SOBEL_FRAMES):  # frames are independent: full-resolution maps of a few at a time
+        x = flat[f0:f0 + _SOBEL_FRAMES].to(out.dtype)  # [F, 3, H, W]
+        gray = wr * x[:, 0] + wg * x[:, 1] + wb * x[:, 2]  # [F, H, W] (slices beat einsum on CPU)
+        # Separable Sobel on the interior, [F, H-2, W-2] each.
+        vs = gray[:, :-2] + 2 * gray[:, 1:-1] + gray[:, 2:]  # vertical smoothing, [F, H-2, W]
+        gx = vs[:, :, 2:] - vs[:, :, :-2]  # [F, H-2, W-2]
+        hs = gray[:, :, :-2] + 2 * gray[:, :, 1:-1] + gray[:, :, 2:]  # horizontal smoothing, [F, H, W-2]
+        gy = hs[:, 2:] - hs[:, :-2]  # [F, H-2, W-2]
+        mag = torch.hypot(gx, gy)  # [F, H-2, W-2]
+        mag = F.pad(mag.unsqueeze(1), (1, 1, 1, 1), mode="replicate")  # [F, 1, H, W]
+        out[f0:f0 + _SOBEL_FRAMES] = F.avg_pool2d(mag, patch_size)  # [F, 1, Hp, Wp], non-overlapping patch means
+    return out.view(B, S, Hp, Wp)
 
 
 def make_projection(channels: int, dim: int, seed: int, device: torch.device | str | None = None,

@@ -460,14 +460,14 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig,
     device = part.role.device
     C = metric.shape[2]
     P = part.tokens_per_frame
-    m = F.normalize(metric.to(device), dim=-1)  # [B, N, C]
+    m = metric.to(device)  # [B, N, C]; rows are normalised as they are gathered (no [B, N, C] copy)
     # Compare sources with absorbers only (not all K slots): absorbers first, stable, padded to the
     # largest count; only padding and frame_window need a mask, so the default path has none.
     n_abs = part.is_absorber.sum(1)  # [B]
     A = part.max_absorbers if part.uniform else int(n_abs.max())  # uniform partitions: no host sync
     abs_slots = torch.sort((~part.is_absorber).to(torch.uint8), dim=1, stable=True).indices[:, :A]  # [B, A]
     abs_pos = part.kept_idx.gather(1, abs_slots)  # [B, A]
-    abs_t = m.gather(1, abs_pos[..., None].expand(B, A, C)).transpose(1, 2)  # [B, C, A]
+    abs_t = F.normalize(m.gather(1, abs_pos[..., None].expand(B, A, C)), dim=-1).transpose(1, 2)  # [B, C, A]
     abs_valid = part.is_absorber.gather(1, abs_slots)  # [B, A]
     need_mask = cfg.frame_window is not None or (not part.uniform and bool((n_abs != A).any()))
     abs_frame = abs_pos // P  # [B, A]
@@ -484,7 +484,7 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig,
         for start in range(0, M, chunk):
             idx = part.src_idx[:, start:start + chunk]  # [B, c]
             c = idx.shape[1]
-            feats = m.gather(1, idx[..., None].expand(B, c, C))  # [B, c, C]
+            feats = F.normalize(m.gather(1, idx[..., None].expand(B, c, C)), dim=-1)  # [B, c, C]
             sim = torch.bmm(feats, abs_t)  # [B, c, A]
             if need_mask:
                 allowed = abs_valid[:, None, :]  # [B, 1, A]
