@@ -12,14 +12,11 @@ import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Mapping
 
-
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ValueError(msg)
+from .validation import require
 
 
 def _positive_int(name: str, value: Any) -> None:
-    _check(isinstance(value, int) and not isinstance(value, bool) and value > 0,
+    require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
            f"{name} must be a positive int; got {value!r}")
 
 
@@ -41,9 +38,9 @@ class DinoConfig:
     def __post_init__(self) -> None:
         for name in ("img_size", "embed_dim", "depth", "num_heads"):
             _positive_int(f"DinoConfig.{name}", getattr(self, name))
-        _check(self.embed_dim % self.num_heads == 0,
+        require(self.embed_dim % self.num_heads == 0,
                f"DinoConfig.embed_dim ({self.embed_dim}) must be divisible by num_heads ({self.num_heads})")
-        _check(self.num_register_tokens >= 0, "DinoConfig.num_register_tokens must be >= 0")
+        require(self.num_register_tokens >= 0, "DinoConfig.num_register_tokens must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -62,7 +59,7 @@ class CameraHeadConfig:
         _positive_int("CameraHeadConfig.num_heads", self.num_heads)
         _positive_int("CameraHeadConfig.num_iterations", self.num_iterations)
         for name in ("trans_act", "quat_act", "fl_act"):
-            _check(getattr(self, name) in ("linear", "relu", "exp", "inv_log"),
+            require(getattr(self, name) in ("linear", "relu", "exp", "inv_log"),
                    f"CameraHeadConfig.{name} must be one of linear, relu, exp, inv_log; got {getattr(self, name)!r}")
 
 
@@ -76,7 +73,7 @@ class DPTConfig:
 
     def __post_init__(self) -> None:
         _positive_int("DPTConfig.features", self.features)
-        _check(len(self.out_channels) == 4, f"DPTConfig.out_channels needs 4 entries; got {self.out_channels!r}")
+        require(len(self.out_channels) == 4, f"DPTConfig.out_channels needs 4 entries; got {self.out_channels!r}")
         object.__setattr__(self, "out_channels", tuple(int(c) for c in self.out_channels))
 
 
@@ -94,7 +91,7 @@ class TrackHeadConfig:
     def __post_init__(self) -> None:
         for name in ("features", "iters", "stride", "corr_levels", "corr_radius", "hidden_size"):
             _positive_int(f"TrackHeadConfig.{name}", getattr(self, name))
-        _check(len(self.out_channels) == 4, f"TrackHeadConfig.out_channels needs 4 entries; got {self.out_channels!r}")
+        require(len(self.out_channels) == 4, f"TrackHeadConfig.out_channels needs 4 entries; got {self.out_channels!r}")
         object.__setattr__(self, "out_channels", tuple(int(c) for c in self.out_channels))
 
 
@@ -144,27 +141,27 @@ class VGGTConfig:
         for name in ("img_size", "patch_size", "embed_dim", "depth", "num_heads", "aa_block_size",
                      "frames_chunk_size"):
             _positive_int(f"VGGTConfig.{name}", getattr(self, name))
-        _check(self.embed_dim % self.num_heads == 0,
+        require(self.embed_dim % self.num_heads == 0,
                f"VGGTConfig.embed_dim ({self.embed_dim}) must be divisible by num_heads ({self.num_heads})")
         head_dim = self.embed_dim // self.num_heads
-        _check(self.rope_freq <= 0 or head_dim % 4 == 0,
+        require(self.rope_freq <= 0 or head_dim % 4 == 0,
                f"2D RoPE needs a head dim divisible by 4; got {head_dim}")
-        _check(self.depth % self.aa_block_size == 0,
+        require(self.depth % self.aa_block_size == 0,
                f"VGGTConfig.depth ({self.depth}) must be a multiple of aa_block_size ({self.aa_block_size})")
         object.__setattr__(self, "aa_order", tuple(self.aa_order))
-        _check(sorted(self.aa_order) == ["frame", "global"],
+        require(sorted(self.aa_order) == ["frame", "global"],
                f"VGGTConfig.aa_order must be ('frame', 'global') or ('global', 'frame'); got {self.aa_order!r}")
         idx = tuple(int(i) for i in self.intermediate_layer_idx)
         object.__setattr__(self, "intermediate_layer_idx", idx)
-        _check(len(idx) == 4, f"VGGTConfig.intermediate_layer_idx needs 4 layers (DPT taps); got {idx!r}")
+        require(len(idx) == 4, f"VGGTConfig.intermediate_layer_idx needs 4 layers (DPT taps); got {idx!r}")
         n_out = self.depth
-        _check(all(0 <= i < n_out for i in idx),
+        require(all(0 <= i < n_out for i in idx),
                f"VGGTConfig.intermediate_layer_idx {idx} must lie in [0, {n_out})")
-        _check(self.patch_embed in PATCH_EMBEDS,
+        require(self.patch_embed in PATCH_EMBEDS,
                f"VGGTConfig.patch_embed must be one of {', '.join(map(repr, PATCH_EMBEDS))}; got {self.patch_embed!r}")
-        _check(self.patch_embed != "dinov2" or self.dino.embed_dim == self.embed_dim,
+        require(self.patch_embed != "dinov2" or self.dino.embed_dim == self.embed_dim,
                f"DinoConfig.embed_dim ({self.dino.embed_dim}) must equal VGGTConfig.embed_dim ({self.embed_dim})")
-        _check(self.camera.num_heads > 0 and (2 * self.embed_dim) % self.camera.num_heads == 0,
+        require(self.camera.num_heads > 0 and (2 * self.embed_dim) % self.camera.num_heads == 0,
                f"camera head dim 2*embed_dim={2 * self.embed_dim} must be divisible by its num_heads")
 
     # ------------------------------------------------------------------ derived quantities

@@ -2,11 +2,28 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, Optional
 
 import numpy as np
 import torch
 from torch import Tensor
+
+
+def require(cond: bool, msg: str) -> None:
+    """Raise ``ValueError(msg)`` unless ``cond`` (the configuration objects' field checks)."""
+    if not cond:
+        raise ValueError(msg)
+
+
+def is_plain_int(x: Any) -> bool:
+    """A Python int, not a bool (configuration values stay JSON-serialisable: no numpy integers)."""
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def is_finite_real(x: Any) -> bool:
+    """A finite Python int or float, not a bool."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def is_int(x: Any) -> bool:

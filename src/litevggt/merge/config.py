@@ -19,6 +19,8 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
+from ..validation import is_finite_real, is_plain_int, require
+
 @dataclass(frozen=True)
 class MethodSpec:
     """What a merge method does: the one table that tells the methods apart (read by the plan code,
@@ -44,19 +46,6 @@ METHODS: dict[str, MethodSpec] = {
     "none": MethodSpec(merges=False, uses_scores=False, protects=False, anchor_key=None, redraw_partition=False,
                        draws=False),
 }
-
-
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ValueError(msg)
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -132,58 +121,58 @@ class MergeConfig:
     protection: str = "anchors_first"
 
     def __post_init__(self) -> None:
-        _check(self.method in METHODS,
+        require(self.method in METHODS,
                f"MergeConfig.method must be one of {tuple(METHODS)}; got {self.method!r}")
         for name in ("grad_weight", "var_weight"):
             v = getattr(self, name)
-            _check(_is_real(v) and v >= 0, f"MergeConfig.{name} must be a finite number >= 0; got {v!r}")
-        _check(self.grad_weight + self.var_weight > 0,
+            require(is_finite_real(v) and v >= 0, f"MergeConfig.{name} must be a finite number >= 0; got {v!r}")
+        require(self.grad_weight + self.var_weight > 0,
                "MergeConfig.grad_weight and var_weight must not both be 0; "
                f"got grad_weight={self.grad_weight!r}, var_weight={self.var_weight!r}")
-        _check(_is_int(self.var_window) and self.var_window >= 1 and self.var_window % 2 == 1,
+        require(is_plain_int(self.var_window) and self.var_window >= 1 and self.var_window % 2 == 1,
                f"MergeConfig.var_window must be an odd int >= 1; got {self.var_window!r}")
-        _check(_is_int(self.var_proj_dim) and self.var_proj_dim >= 0,
+        require(is_plain_int(self.var_proj_dim) and self.var_proj_dim >= 0,
                f"MergeConfig.var_proj_dim must be an int >= 0 (0 = no projection); got {self.var_proj_dim!r}")
-        _check(_is_real(self.protect_ratio) and 0 <= self.protect_ratio < 1,
+        require(is_finite_real(self.protect_ratio) and 0 <= self.protect_ratio < 1,
                f"MergeConfig.protect_ratio must be a number in [0, 1); got {self.protect_ratio!r}")
         stride = self.anchor_stride
-        _check(isinstance(stride, (tuple, list)) and len(stride) == 2
-               and all(_is_int(s) and s >= 1 for s in stride),
+        require(isinstance(stride, (tuple, list)) and len(stride) == 2
+               and all(is_plain_int(s) and s >= 1 for s in stride),
                f"MergeConfig.anchor_stride must be two ints >= 1 (rows, cols); got {stride!r}")
         object.__setattr__(self, "anchor_stride", (int(stride[0]), int(stride[1])))
-        _check(_is_int(self.start_layer) and self.start_layer >= 0,
+        require(is_plain_int(self.start_layer) and self.start_layer >= 0,
                f"MergeConfig.start_layer must be an int >= 0; got {self.start_layer!r}")
         layers = self.recompute_layers
         if layers is not None:
-            _check(isinstance(layers, (tuple, list)) and len(layers) > 0 and all(_is_int(i) for i in layers),
+            require(isinstance(layers, (tuple, list)) and len(layers) > 0 and all(is_plain_int(i) for i in layers),
                    "MergeConfig.recompute_layers must be None (every layer) or a non-empty tuple of ints; "
                    f"got {layers!r}")
             layers = tuple(int(i) for i in layers)
-            _check(all(a < b for a, b in zip(layers, layers[1:])),
+            require(all(a < b for a, b in zip(layers, layers[1:])),
                    f"MergeConfig.recompute_layers must be strictly increasing; got {layers!r}")
-            _check(layers[0] == self.start_layer,
+            require(layers[0] == self.start_layer,
                    "MergeConfig.recompute_layers must start at start_layer (the first merged layer builds "
                    f"the plan; earlier layers do not merge); got {layers!r} with start_layer={self.start_layer}")
             object.__setattr__(self, "recompute_layers", layers)
         for name in ("size_weighted", "specials_absorb"):
-            _check(isinstance(getattr(self, name), bool),
+            require(isinstance(getattr(self, name), bool),
                    f"MergeConfig.{name} must be a bool; got {getattr(self, name)!r}")
-        _check(_is_int(self.seed) and self.seed >= 0, f"MergeConfig.seed must be an int >= 0; got {self.seed!r}")
-        _check(self.match_chunk_size is None or (_is_int(self.match_chunk_size) and self.match_chunk_size >= 1),
+        require(is_plain_int(self.seed) and self.seed >= 0, f"MergeConfig.seed must be an int >= 0; got {self.seed!r}")
+        require(self.match_chunk_size is None or (is_plain_int(self.match_chunk_size) and self.match_chunk_size >= 1),
                f"MergeConfig.match_chunk_size must be None (adaptive) or an int >= 1; got {self.match_chunk_size!r}")
-        _check(self.size_weighted_mode in ("auto", "mask", "channel"),
+        require(self.size_weighted_mode in ("auto", "mask", "channel"),
                f"MergeConfig.size_weighted_mode must be 'auto', 'mask' or 'channel'; got {self.size_weighted_mode!r}")
-        _check(self.matching in ("cosine", "random"),
+        require(self.matching in ("cosine", "random"),
                f"MergeConfig.matching must be 'cosine' or 'random'; got {self.matching!r}")
-        _check(self.protection in ("protect_first", "anchors_first"),
+        require(self.protection in ("protect_first", "anchors_first"),
                f"MergeConfig.protection must be 'protect_first' or 'anchors_first'; got {self.protection!r}")
-        _check(self.frame_window is None or (_is_int(self.frame_window) and self.frame_window >= 0),
+        require(self.frame_window is None or (is_plain_int(self.frame_window) and self.frame_window >= 0),
                f"MergeConfig.frame_window must be None (all frames) or an int >= 0; got {self.frame_window!r}")
         if self.spec.official_compatible:
             unsupported = {"specials_absorb": (self.specials_absorb, True), "matching": (self.matching, "cosine"),
                            "frame_window": (self.frame_window, None)}
             for name, (value, official) in unsupported.items():
-                _check(value == official, f"MergeConfig.{name} must be {official!r} with method 'official' (the "
+                require(value == official, f"MergeConfig.{name} must be {official!r} with method 'official' (the "
                        f"official code has no such option); got {value!r}")
 
     # ------------------------------------------------------------------ derived
@@ -225,7 +214,7 @@ class MergeConfig:
 
     def merges_at(self, layer: int) -> bool:
         """Whether global layer ``layer`` attends over merged tokens."""
-        _check(_is_int(layer) and layer >= 0, f"layer must be an int >= 0; got {layer!r}")
+        require(is_plain_int(layer) and layer >= 0, f"layer must be an int >= 0; got {layer!r}")
         return self.enabled and layer >= self.start_layer
 
     def recompute_at(self, layer: int) -> bool:

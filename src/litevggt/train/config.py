@@ -15,11 +15,12 @@ The presets are ``configs/finetune-paper.json`` (the paper's recipe) and ``confi
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
+
+from ..validation import is_finite_real, is_plain_int
 
 __all__ = ["TrainConfig", "OptimConfig", "DataConfig", "SourceConfig", "ColorJitterConfig", "SOURCE_KINDS",
            "AMP_MODES", "RUN_ONLY_KEYS"]
@@ -35,22 +36,14 @@ def _fail(msg: str) -> None:
     raise ValueError(msg)
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _int(owner: str, name: str, v: Any, low: int) -> None:
-    if not (_is_int(v) and v >= low):
+    if not (is_plain_int(v) and v >= low):
         _fail(f"{owner}.{name} must be an int >= {low}; got {v!r}")
 
 
 def _real(owner: str, name: str, v: Any, low: float | None = None, high: float | None = None,
           open_low: bool = False) -> None:
-    ok = _is_real(v) and (low is None or (v > low if open_low else v >= low)) and (high is None or v <= high)
+    ok = is_finite_real(v) and (low is None or (v > low if open_low else v >= low)) and (high is None or v <= high)
     if not ok:
         lo = "" if low is None else (f" > {low}" if open_low else f" >= {low}")
         hi = "" if high is None else f" <= {high}"
@@ -58,7 +51,7 @@ def _real(owner: str, name: str, v: Any, low: float | None = None, high: float |
 
 
 def _pair(owner: str, name: str, v: Any, kind: str) -> tuple:
-    check = _is_int if kind == "int" else _is_real
+    check = is_plain_int if kind == "int" else is_finite_real
     if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(check(x) for x in v) and v[0] <= v[1]):
         _fail(f"{owner}.{name} must be [min, max] ({kind}s, min <= max); got {v!r}")
     return tuple(v)
@@ -165,7 +158,7 @@ class SourceConfig:
             _int(o, "num_scenes", self.num_scenes, 1)
         if self.render_size is not None:
             rs = self.render_size
-            if not (isinstance(rs, (list, tuple)) and len(rs) == 2 and all(_is_int(x) and x >= 14 for x in rs)):
+            if not (isinstance(rs, (list, tuple)) and len(rs) == 2 and all(is_plain_int(x) and x >= 14 for x in rs)):
                 _fail(f"{o}.render_size must be [H, W] (ints >= 14) or null; got {rs!r}")
             object.__setattr__(self, "render_size", tuple(rs))
         from ..data.synthetic import TRAJECTORIES
@@ -315,7 +308,7 @@ class OptimConfig:
         _real(o, "warmup", self.warmup, 0.0, 1.0)
         _real(o, "weight_decay", self.weight_decay, 0.0)
         b = self.betas
-        if not (isinstance(b, (list, tuple)) and len(b) == 2 and all(_is_real(x) and 0 <= x < 1 for x in b)):
+        if not (isinstance(b, (list, tuple)) and len(b) == 2 and all(is_finite_real(x) and 0 <= x < 1 for x in b)):
             _fail(f"{o}.betas must be two numbers in [0, 1); got {b!r}")
         object.__setattr__(self, "betas", tuple(float(x) for x in b))
         _real(o, "eps", self.eps, 0.0, open_low=True)
@@ -330,7 +323,7 @@ class OptimConfig:
             if not (isinstance(item, (list, tuple)) and len(item) == 2 and isinstance(item[0], str) and item[0]):
                 _fail(f"{o}.clip entries must be module name -> max norm; got {item!r}")
             name, norm = item
-            if norm is not None and not (_is_real(norm) and norm > 0):
+            if norm is not None and not (is_finite_real(norm) and norm > 0):
                 _fail(f"{o}.clip[{name!r}] must be a number > 0 or null; got {norm!r}")
             out.append((name, None if norm is None else float(norm)))
         names = [n for n, _ in out]
