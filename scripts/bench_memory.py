@@ -4,7 +4,8 @@ on this machine, next to the memory planner's predictions (litevggt.memory); and
 predictions for VGGT-1B at 518x392.
 
 Every variant runs in a fresh process (peak RSS is per process: ``/proc/self/clear_refs`` resets the
-high-water mark after the model and the images exist, so the growth is the forward's own). Two
+high-water mark after the model and the images exist, so the growth is the forward's own; glibc's
+mmap threshold is fixed so that freed tensors leave the resident set). Two
 scopes: the aggregator alone (what low-memory mode changes: blocks and taps) and the whole model
 (heads and their dense outputs included). Times are the aggregator's, best of ``--repeats`` warm
 calls, variants interleaved; quote ratios, not seconds.
@@ -111,7 +112,7 @@ def child(args) -> None:
                       "times_s": times, "checksum": check}))
 
 
-def predictions(args) -> dict:
+def predictions(args, frames: int | None = None, big: bool = True) -> dict:
     import torch
 
     from litevggt import MergeConfig, VGGTConfig
@@ -133,12 +134,14 @@ def predictions(args) -> dict:
             if "tap_dtype" in kw:
                 kw["tap_dtype"] = getattr(torch, kw["tap_dtype"])
             low = LowMemoryConfig(**kw)
-        e = estimate(cfg, args.frames, H, W, merge, low_memory=low, precision=precision,
+        e = estimate(cfg, frames or args.frames, H, W, merge, low_memory=low, precision=precision,
                      on_cpu=args.device == "cpu")
         fixed = e.parts.get("weights", 0) + e.parts.get("images", 0)  # resident before the forward
         agg = max(e.phases["patch_embed"], e.phases["aggregator"]) - fixed  # the aggregator scope embeds too
         full = e.peak_bytes - fixed
         here[name] = {"aggregator_bytes": agg, "full_bytes": full, "phase": e.phase, "parts": e.parts}
+    if not big:
+        return {"measured_config": here}
     big = VGGTConfig(enable_track=False)
     table = {}
     for S in (100, 200, 500, 1000, 2000):
@@ -171,6 +174,8 @@ def main(argv=None) -> int:
                     help="the model's weights and the images")
     ap.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(CPU_VARIANTS))
     ap.add_argument("--scopes", nargs="+", choices=["aggregator", "full"], default=["aggregator", "full"])
+    ap.add_argument("--no-calibrate", dest="calibrate", action="store_false",
+                    help="skip the one-frame runs that measure the runtime's fixed overhead")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/memory_cpu.json")
@@ -181,19 +186,29 @@ def main(argv=None) -> int:
     if args.child:
         child(args)
         return 0
+    def measure(name: str, scope: str, frames: int, repeats: int) -> dict:
+        cmd = [sys.executable, __file__, "--child", name, "--scope", scope, "--preset", args.preset,
+               "--frames", str(frames), "--size", *map(str, args.hw), "--threads", str(args.threads),
+               "--repeats", str(repeats), "--device", args.device, "--dtype", args.dtype]
+        # A fixed mmap threshold: glibc's dynamic one would serve later large tensors from the heap,
+        # whose freed pages stay resident, and RSS would measure the allocator, not the forward.
+        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MALLOC_MMAP_THRESHOLD_="131072")
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if res.returncode:
+            raise SystemExit(f"{name}/{scope} failed:\n{res.stderr}")
+        out = json.loads(res.stdout.strip().splitlines()[-1])
+        print(name, scope, frames, out, flush=True)
+        return out
+
     results: dict = {name: {} for name in args.variants}
+    baseline: dict = {name: {} for name in args.variants}  # one frame: the runtime's fixed overhead
     for scope in args.scopes:
         for name in args.variants:
-            cmd = [sys.executable, __file__, "--child", name, "--scope", scope, "--preset", args.preset,
-                   "--frames", str(args.frames), "--size", *map(str, args.hw), "--threads", str(args.threads),
-                   "--repeats", str(args.repeats), "--device", args.device, "--dtype", args.dtype]
-            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-            res = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if res.returncode:
-                raise SystemExit(f"{name}/{scope} failed:\n{res.stderr}")
-            results[name][scope] = json.loads(res.stdout.strip().splitlines()[-1])
-            print(name, scope, results[name][scope], flush=True)
+            results[name][scope] = measure(name, scope, args.frames, args.repeats)
+            if args.calibrate:
+                baseline[name][scope] = measure(name, scope, 1, 0)
     pred = predictions(args)
+    one = predictions(args, frames=1, big=False) if args.calibrate else None
     rows = {}
     for name, r in results.items():
         p = pred["measured_config"][name]
@@ -202,11 +217,20 @@ def main(argv=None) -> int:
         if "oom" in agg or "oom" in full:
             rows[name] = {"oom": agg.get("oom") or full.get("oom")}
             continue
+        # The runtime's fixed overhead (allocator, thread pools, kernel workspaces): measured at one frame
+        # minus the prediction there, added to the prediction (0 without --calibrate, e.g. on CUDA).
+        over = {sc: 0.0 for sc in ("aggregator", "full")}
+        if one is not None:
+            q = one["measured_config"][name]
+            for sc, key in (("aggregator", "aggregator_bytes"), ("full", "full_bytes")):
+                if sc in baseline[name] and "growth_bytes" in baseline[name][sc]:
+                    over[sc] = baseline[name][sc]["growth_bytes"] - q[key]
         rows[name] = {
             "aggregator_peak_mib": agg["growth_bytes"] / 2 ** 20,
-            "aggregator_predicted_mib": p["aggregator_bytes"] / 2 ** 20,
+            "aggregator_predicted_mib": (p["aggregator_bytes"] + over["aggregator"]) / 2 ** 20,
             "full_peak_mib": full["growth_bytes"] / 2 ** 20,
-            "full_predicted_mib": p["full_bytes"] / 2 ** 20,
+            "full_predicted_mib": (p["full_bytes"] + over["full"]) / 2 ** 20,
+            "fixed_overhead_mib": {k: v / 2 ** 20 for k, v in over.items()},
             "aggregator_time_s": min(agg["times_s"]) if agg["times_s"] else agg["first_s"],
             "checksum_aggregator": agg["checksum"], "checksum_depth": full["checksum"],
         }

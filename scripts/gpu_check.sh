@@ -27,7 +27,7 @@ timeout 480 python -m litevggt.bench --preset vggt-1b --device cuda --dtype bflo
 for S in 200 1000; do
   V="lite_low_host_outputs lite_low_offload"
   [ "$S" -le 200 ] && V="vggt_star lite $V"
-  timeout 240 python scripts/bench_memory.py --preset vggt-1b --device cuda --dtype bfloat16 --size 392 518 \
+  timeout 240 python scripts/bench_memory.py --preset vggt-1b --device cuda --dtype bfloat16 --size 392 518 --no-calibrate \
     --frames "$S" --scopes full --repeats 0 --variants $V --out "$OUT/memory_vggt1b_cuda_S$S.json" \
     2>&1 | tee "$OUT/memory_S$S.log" || echo "memory check at $S frames stopped (timeout or error)"
 done

@@ -57,7 +57,7 @@ class LowMemoryConfig:
     """
 
     frame_chunk: int = 8
-    token_chunk: int = 4096
+    token_chunk: int = 2048
     query_chunk: int | None = None
     head_chunk: int | None = None
     tap_dtype: torch.dtype | None = None
