@@ -10,6 +10,7 @@ from .merge.patch import is_patched, merging_disabled, patch, set_merge_config, 
 from .merge.plan import ForwardStats
 from .lite import LiteAggregator, LiteVGGT
 from .builder import load
+from .lowmem import LowMemoryConfig
 
 __version__ = "0.1.0"
 
@@ -17,4 +18,5 @@ __all__ = [
     "VGGT", "VGGTConfig", "DinoConfig", "CameraHeadConfig", "DPTConfig", "TrackHeadConfig", "Aggregator",
     "CheckpointError", "autocast_for", "__version__", "MergeConfig", "LiteAggregator", "LiteVGGT", "ForwardStats", "load",
     "apply_fp8", "available_backends", "remove_fp8", "patch", "unpatch", "merging_disabled", "is_patched", "set_merge_config",
+    "LowMemoryConfig",
 ]
