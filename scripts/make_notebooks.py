@@ -90,6 +90,33 @@ with litevggt.merging_disabled(vggt):
     same = torch.equal(vggt(images)["depth"], ref["depth"])
 litevggt.unpatch(vggt)
 print("merging_disabled equals vanilla:", same, "| after unpatch:", torch.equal(vggt(images)["depth"], ref["depth"]))""",
+    """md:## Look at the result: bundle adjustment, a GLB scene, the viewer
+
+`litevggt reconstruct` writes the result set (COLMAP model, `points.ply`, depth maps); `--ba` refines
+the cameras with tracks and pycolmap, `--glb` adds `scene.glb` (points and camera frustums, y up),
+and `litevggt view DIR` serves the folder in the browser (confidence slider, frustums with their
+images, frame selector). Needs `pip install 'litevggt[ba,glb,viewer]'`. From a terminal:
+`litevggt reconstruct frames/ --out rec --ba --glb && litevggt view rec`.""",
+    """import json, tempfile
+from pathlib import Path
+from litevggt.cli import main as litevggt_cli
+from litevggt.data.synthetic import write_image_folder
+
+work = Path(tempfile.mkdtemp())
+write_image_folder(scene, work / "frames")
+code = litevggt_cli(["--quiet", "reconstruct", str(work / "frames" / "frame_*.png"), "--out", str(work / "rec"),
+                     "--ckpt", CKPT, "--ba", "--glb"])
+summary = json.loads((work / "rec" / "summary.json").read_text())
+ba = summary["ba"]
+print(f"exit {code}; bundle adjustment: {ba['tracks_used']} tracks, reprojection error "
+      f"{ba['reproj_error_before_px']['mean']:.2f} -> {ba['reproj_error_after_px']['mean']:.2f} px")""",
+    """import trimesh
+glb = trimesh.load(work / "rec" / "scene.glb")  # what Blender or any glTF viewer opens
+print({name: type(g).__name__ for name, g in list(glb.geometry.items())[:3]}, "...", len(glb.geometry), "geometries")""",
+    """from litevggt.viewer import serve
+viewer = serve(work / "rec", port=8080)  # open the printed address in a browser
+print(viewer.url, "shows", viewer.shown_points(), "points of", len(viewer.data.points))
+viewer.stop()  # keep it running instead to look around""",
 ]
 
 INSIDE = [

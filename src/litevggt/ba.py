@@ -10,7 +10,8 @@ The pipeline of upstream VGGT's ``demo_colmap.py --use_ba``, on litevggt's array
    OpenCV's pyramidal Lucas-Kanade flow (:func:`track_opencv`, chained frame to frame with a
    forward-backward check), for models whose track head is not trained.
 3. **Filtering and triangulation** with the predicted cameras (:func:`triangulate`): observations
-   below the visibility / confidence thresholds or outside the image are dropped; each track is
+   below the visibility / confidence thresholds, outside the image, or whose image patch does not
+   match the query frame's (:func:`patch_ncc`) are dropped; each track is
    triangulated (linear multi-view DLT), observations whose reprojection error exceeds
    ``max_reproj_error`` are dropped and the track triangulated again; tracks with fewer than
    ``min_track_length`` observations, a point behind a camera or a triangulation angle below
@@ -42,7 +43,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 __all__ = ["BAOptions", "Tracks", "BAResult", "require_pycolmap", "query_frames", "detect_keypoints", "track_opencv",
-           "HeadTracker", "load_track_head", "triangulate", "reprojection_errors", "filter_tracks", "bundle_adjust",
+           "HeadTracker", "load_track_head", "patch_ncc", "triangulate", "reprojection_errors", "filter_tracks", "bundle_adjust",
            "refine_cameras"]
 
 DETECTORS = ("sift", "orb", "gftt")
@@ -67,7 +68,8 @@ class BAOptions:
     Args:
         query_frames: frames whose keypoints are tracked (evenly spaced, frame 0 first).
         keypoints_per_frame: at most this many keypoints per query frame.
-        detector: ``"sift"`` (default), ``"orb"`` or ``"gftt"`` (Shi-Tomasi corners).
+        detector: ``"gftt"`` (Shi-Tomasi corners, default: the most tracks on small images), ``"sift"``
+            or ``"orb"``.
         tracker: ``"head"`` (the model's track head), ``"opencv"`` (pyramidal Lucas-Kanade) or
             ``"auto"`` (the head when its weights are trained, else OpenCV); resolved by the caller.
         vis_threshold: observations with a track-head visibility below this are dropped (upstream 0.2).
@@ -90,11 +92,16 @@ class BAOptions:
         max_iterations: Ceres iterations.
         lk_window: Lucas-Kanade window (pixels) for the OpenCV tracker.
         lk_fb_threshold: forward-backward error (pixels) above which an OpenCV track is lost.
+        min_ncc: observations whose ``(2 r + 1)^2`` patch correlates with the query frame's patch less
+            than this (normalised cross-correlation) are dropped: a photometric check that catches
+            tracks that did not follow the image content (an untrained track head's), whichever
+            tracker made them. -1 turns the check off.
+        ncc_radius: ``r``, the patch radius in pixels.
     """
 
     query_frames: int = 4
     keypoints_per_frame: int = 512
-    detector: str = "sift"
+    detector: str = "gftt"
     tracker: str = "auto"
     vis_threshold: float = 0.2
     conf_threshold: float = 0.2
@@ -110,6 +117,8 @@ class BAOptions:
     max_iterations: int = 100
     lk_window: int = 21
     lk_fb_threshold: float = 1.0
+    min_ncc: float = 0.7
+    ncc_radius: int = 4
 
     def __post_init__(self) -> None:
         for name in ("query_frames", "keypoints_per_frame", "max_iterations", "min_tracks", "lk_window"):
@@ -130,6 +139,10 @@ class BAOptions:
         for name in ("max_reproj_error", "loss_scale", "lk_fb_threshold"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; got {getattr(self, name)!r}")
+        if not -1.0 <= self.min_ncc <= 1.0:
+            raise ValueError(f"min_ncc must lie in [-1, 1]; got {self.min_ncc!r}")
+        if not isinstance(self.ncc_radius, int) or self.ncc_radius < 1:
+            raise ValueError(f"ncc_radius must be an integer >= 1; got {self.ncc_radius!r}")
         if not 0.0 <= self.min_tri_angle_deg < 90.0:
             raise ValueError(f"min_tri_angle_deg must lie in [0, 90); got {self.min_tri_angle_deg!r}")
 
@@ -353,24 +366,39 @@ class HeadTracker:
         return Tracks(to_np(xy).transpose(1, 0, 2), to_np(vis).T, to_np(conf).T, np.full(N, query, dtype=np.int64))
 
 
-def load_track_head(cfg, ckpt: Any, device) -> tuple[Any, bool]:
+def load_track_head(cfg, ckpt: Any, device, image_hw: tuple[int, int] | None = None) -> tuple[Any, bool]:
     """A track head for ``cfg`` with the checkpoint's ``track_head.*`` weights (strict), or seeded random
     weights (seed 0) when the checkpoint has none (the shipped micro models, ``--config`` without
     ``--ckpt``). Returns ``(head, trained)``.
+
+    The tracker's correlation pyramid halves the half-resolution feature maps ``corr_levels - 1``
+    times; for images too small for the configured levels an untrained head gets fewer levels, and a
+    trained one (whose weights fix the count) raises ValueError naming the smallest size.
     """
+    import dataclasses
+    import math
+
     import torch
 
     from .checkpoint import check_finite, filter_checkpoint, read_checkpoint
     from .models.vggt import build_heads
     from .weights import is_shipped, shipped_info
 
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        head = build_heads(cfg, only="track_head")["track_head"]
     sd = {}
     if ckpt is not None and not (is_shipped(ckpt) and not shipped_info(ckpt)["config"].get("enable_track")):
         raw, _ = filter_checkpoint(read_checkpoint(ckpt))
         sd = {k[len("track_head."):]: v for k, v in raw.items() if k.startswith("track_head.")}
+    if image_hw is not None:
+        fits = int(math.floor(math.log2(max(1, min(image_hw) // 2)))) + 1  # pyramid levels of an H/2 x W/2 map
+        if fits < cfg.track.corr_levels:
+            if sd:
+                need = 2 * 2 ** (cfg.track.corr_levels - 1)
+                raise ValueError(f"images of {image_hw[0]}x{image_hw[1]} are too small for the track head's "
+                                 f"{cfg.track.corr_levels} correlation levels (at least {need} px per side)")
+            cfg = cfg.replace(track=dataclasses.replace(cfg.track, corr_levels=max(1, fits)))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        head = build_heads(cfg, only="track_head")["track_head"]
     if sd:
         check_finite(sd)
         head.load_state_dict(sd, strict=True)
@@ -434,9 +462,37 @@ def _tri_angle_deg(X: np.ndarray, mask: np.ndarray, E: np.ndarray, chunk: int = 
     return out
 
 
+def patch_ncc(images: np.ndarray, tracks: Tracks, radius: int = 4) -> np.ndarray:
+    """``[T, S]`` normalised cross-correlation between each observation's patch and its track's patch
+    in the query frame (bilinear samples, ``(2 radius + 1)^2`` pixels; -1 where a patch is flat).
+
+    Args:
+        images: ``[S, H, W, 3]`` RGB uint8 (or ``[S, H, W]`` grey).
+    """
+    import cv2
+
+    S = images.shape[0]
+    T = len(tracks)
+    gray = np.stack([_gray(images[s]).astype(np.float32) for s in range(S)])  # [S, H, W]
+    d = np.arange(-radius, radius + 1, dtype=np.float32)
+    off = np.stack(np.meshgrid(d, d, indexing="xy"), -1).reshape(-1, 2)  # [P, 2] (dx, dy)
+    patches = np.empty((T, S, off.shape[0]), np.float32)
+    for s in range(S):  # per frame: every track's patch at once
+        pts = tracks.xy[:, s, None, :].astype(np.float32) + off[None]  # [T, P, 2]
+        patches[:, s] = cv2.remap(gray[s], pts[..., 0], pts[..., 1], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REPLICATE)
+    patches -= patches.mean(-1, keepdims=True)
+    norm = np.linalg.norm(patches, axis=-1)  # [T, S]
+    ref = patches[np.arange(T), tracks.query_frame]  # [T, P]
+    ref_norm = norm[np.arange(T), tracks.query_frame]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncc = np.einsum("tsp,tp->ts", patches, ref) / (norm * ref_norm[:, None])
+    return np.where(np.isfinite(ncc) & (norm > 1e-3) & (ref_norm[:, None] > 1e-3), ncc, -1.0)
+
+
 def filter_tracks(tracks: Tracks, E: np.ndarray, K: np.ndarray, hw: tuple[int, int],
-                  options: BAOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Step 3 of the module docstring.
+                  options: BAOptions, images: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3 of the module docstring (with ``images``, also the photometric check of ``min_ncc``).
 
     Returns:
         ``(keep [T] bool, mask [T, S] bool, X [T, 3])``: the kept tracks, their kept observations and
@@ -447,6 +503,8 @@ def filter_tracks(tracks: Tracks, E: np.ndarray, K: np.ndarray, hw: tuple[int, i
     inside = (xy[..., 0] >= 0) & (xy[..., 0] <= W - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= H - 1)
     mask = (tracks.vis >= options.vis_threshold) & (tracks.conf >= options.conf_threshold) & inside \
         & np.isfinite(xy).all(-1)
+    if images is not None and options.min_ncc > -1:
+        mask &= patch_ncc(images, tracks, options.ncc_radius) >= options.min_ncc
     mask[np.arange(len(tracks)), tracks.query_frame] = True  # the keypoint itself
     X = np.full((len(tracks), 3), np.nan)
     for _ in range(2):  # triangulate, drop outlying observations, triangulate again
@@ -575,7 +633,7 @@ def refine_cameras(images: np.ndarray, extrinsics: np.ndarray, intrinsics: np.nd
             parts.append(track(q, kp))
     tracks = Tracks.concat(parts, S)
     t_track = time.perf_counter()
-    keep, mask, X = filter_tracks(tracks, E, K, (H, W), options) if len(tracks) else \
+    keep, mask, X = filter_tracks(tracks, E, K, (H, W), options, rgb) if len(tracks) else \
         (np.zeros(0, bool), np.zeros((0, S), bool), np.zeros((0, 3)))
     xy, mask, X = tracks.xy[keep], mask[keep], X[keep]
     stats.update(keypoints=n_kp, tracks=len(tracks), tracks_used=int(keep.sum()), observations=int(mask.sum()),
@@ -592,10 +650,22 @@ def refine_cameras(images: np.ndarray, extrinsics: np.ndarray, intrinsics: np.nd
     else:
         Eb, Kb, Xb, info = bundle_adjust(E, K, (H, W), X, xy, mask, options)
         stats["solver"] = info
-        after = _mean_err(Xb, xy, mask, Eb, Kb)
+        # points the adjustment moved behind a camera or far from an observation are dropped with their
+        # observations; the errors before and after are compared on the observations that remain
+        err_b = reprojection_errors(Xb, xy, Eb, Kb)
+        good = ~((mask & ~(err_b <= options.max_reproj_error)).any(1))
+        stats["points_dropped_after_ba"] = int((~good).sum())
+        m2 = mask & good[:, None]
+        before2, after = _mean_err(X, xy, m2, E, K), _mean_err(Xb, xy, m2, Eb, Kb)
+        stats["reproj_error_before_px"] = {"mean": before2[0], "median": before2[1]}
         stats["reproj_error_after_px"] = {"mean": after[0], "median": after[1]}
-        if np.isfinite(after[0]) and after[0] <= before[0] and np.isfinite(Eb).all() and np.isfinite(Kb).all():
+        if good.sum() >= options.min_tracks and np.isfinite(after[0]) and after[0] <= before2[0] \
+                and np.isfinite(Eb).all() and np.isfinite(Kb).all():
             applied, E2, K2, X2 = True, Eb, Kb, Xb
+            keep[np.flatnonzero(keep)[~good]] = False
+            xy, mask, X2 = xy[good], mask[good], X2[good]
+            stats["tracks_used"] = int(keep.sum())
+            stats["observations"] = int(mask.sum())
         else:
             reason = (f"bundle adjustment did not lower the reprojection error ({before[0]:.3f} -> {after[0]:.3f} px); "
                       "the predicted cameras are kept")
@@ -608,7 +678,81 @@ def refine_cameras(images: np.ndarray, extrinsics: np.ndarray, intrinsics: np.nd
     err = reprojection_errors(X2, xy, E2, K2) if len(X2) else np.zeros((0, S))
     per_point = np.where(mask, err, 0).sum(1) / np.maximum(mask.sum(1), 1)
     qf = tracks.query_frame[keep]
+    if not applied:
+        X2 = X
     q_xy = np.clip(np.round(xy[np.arange(len(xy)), qf]).astype(np.int64), 0, [W - 1, H - 1])
     colors = rgb[qf, q_xy[:, 1], q_xy[:, 0]] if len(xy) else np.zeros((0, 3), np.uint8)
     p_idx, f_idx = np.nonzero(mask)  # observations, point-major
     return BAResult(E2, K2, X2, colors, p_idx, f_idx, xy[p_idx, f_idx], per_point, applied, reason, stats)
+
+
+# ---------------------------------------------------------------------------------------------- command line
+class BARun:
+    """``reconstruct --ba`` from start to end, so that the command line only calls in:
+
+    ``run = BARun(model, cfg, ckpt, options)``, ``run.prepare((H, W))`` (once the images are loaded:
+    resolves the tracker, gives the model its track head when the head tracks), ``with run.tracking(images) as qp:
+    pred = model(images, query_points=qp)`` (frame 0's keypoints for the head; None for OpenCV), then
+    ``run.refine(images, extrinsics, intrinsics, pred)``.
+    """
+
+    def __init__(self, model, cfg, ckpt, options: BAOptions) -> None:
+        require_pycolmap()
+        self.model, self.cfg, self.ckpt, self.options = model, cfg, ckpt, options
+        self.tracker = options.tracker
+        self.head_trained = None
+        self._head: HeadTracker | None = None
+        self._kp0: np.ndarray | None = None
+
+    def prepare(self, image_hw: tuple[int, int]) -> None:
+        """Pick the tracker (reads the checkpoint's track-head weights) and give the model its head.
+
+        Raises:
+            ValueError: the images are too small for a trained track head."""
+        if self.tracker in ("auto", "head"):
+            model = self.model
+            device = next(model.parameters()).device
+            head, trained = load_track_head(self.cfg, self.ckpt, device, image_hw)
+            self.head_trained = trained
+            if self.tracker == "auto":
+                self.tracker = "head" if trained else "opencv"
+                if not trained:
+                    logger.info("--ba: the checkpoint has no trained track head; tracking with OpenCV's "
+                                "Lucas-Kanade flow (--ba-tracker head uses the untrained head anyway)")
+            elif not trained:
+                logger.warning("--ba-tracker head: the checkpoint has no track-head weights; the head has random "
+                               "weights (seed 0), so few tracks will pass the filters")
+            if self.tracker == "head":
+                model.track_head = head
+
+    def tracking(self, images):
+        """Context for the model's forward; yields the query points to pass (or None)."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def ctx():
+            if self.tracker != "head":
+                yield None
+                return
+            first = images[0].permute(1, 2, 0).float().cpu().numpy()  # [H, W, 3]
+            self._kp0 = detect_keypoints(first, self.options.keypoints_per_frame, self.options.detector)
+            if len(self._kp0) == 0:
+                self._kp0 = np.array([[first.shape[1] / 2, first.shape[0] / 2]])  # the head needs one query
+            self._head = HeadTracker(self.model, self._kp0)
+            with self._head:
+                yield self._head.query_points
+        return ctx()
+
+    def refine(self, images: np.ndarray, extrinsics, intrinsics, pred: dict | None = None) -> BAResult:
+        """:func:`refine_cameras` with the tracker chosen; ``images`` ``[S, H, W, 3]`` in [0, 1]."""
+        track = None
+        keypoints = None
+        if self.tracker == "head":
+            head = self._head
+            track = lambda q, p: head(q, p, pred)  # noqa: E731
+            keypoints = {0: self._kp0}
+        res = refine_cameras(images, extrinsics, intrinsics, self.options, track=track, keypoints=keypoints)
+        res.stats.update(tracker=self.tracker, track_head_trained=self.head_trained)
+        if self._head is not None:
+            self._head.fmaps = None  # free the feature maps
+        return res

@@ -1,4 +1,4 @@
-"""The ``litevggt`` command line: reconstruct, demo, info, bench.
+"""The ``litevggt`` command line: reconstruct (with --ba, --glb), demo, view, info, bench.
 
 Exit codes: 0 success, 2 bad usage or input (one clear line, no traceback; ``--debug`` shows it),
 1 any other failure.
@@ -16,7 +16,7 @@ import signal
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -68,6 +68,16 @@ def _percentile(text: str) -> float:
     if not 0.0 <= v < 100.0:
         raise argparse.ArgumentTypeError(f"must be a percentile in [0, 100) (the share of lowest-confidence "
                                          f"pixels dropped); got {v:g}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0; got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0; got {text!r}")
     return v
 
 
@@ -266,7 +276,7 @@ def _signals_blocked():
 def output_bytes(S: int, H: int, W: int, conf_threshold: float, sparse_per_frame: int) -> int:
     """Upper estimate of what `write_outputs` writes for S frames of H x W (for the free-space check)."""
     px = S * H * W
-    maps = px * (4 + 4 + 2) + S * 1024  # depth .npy, conf .npy, 16-bit preview, sidecar JSON
+    maps = px * (4 + 4 + 2 + 1) + S * 1024  # depth .npy, conf .npy, 16-bit preview, JPEG input, sidecar JSON
     dense = int(px * (1 - conf_threshold / 100)) * 15 + 1024  # PLY: xyz float32 + rgb
     sparse = S * sparse_per_frame * 64 + S * 512  # binary COLMAP: point record + track, image records
     return int(1.1 * (maps + dense + sparse)) + (1 << 20)
@@ -301,6 +311,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
         raise UserError("reconstruct needs the camera and depth heads; the configuration disables "
                         + ("the camera head" if not cfg.enable_camera else "the depth head"))
     device = pick_device(args.device)
+    ba_options = _check_extras(args)
     merge = {"ga": MergeConfig(), "naive": MergeConfig.naive(), "none": MergeConfig.none()}[args.merge]
     precision = "autocast" if device.type == "cuda" else "fp32"  # what step 5 runs
 
@@ -324,6 +335,10 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             t0 = time.perf_counter()
             model = build_model(cfg, merge, ckpt, device, args.fp8)
             fp8_used = getattr(model, "_cli_fp8", "off")
+            ba_run = None
+            if ba_options is not None:
+                from .ba import BARun
+                ba_run = BARun(model, cfg, ckpt, ba_options)
             timing = {"model_s": time.perf_counter() - t0}
             bar.set_postfix_str("model ready")
             bar.update()
@@ -346,12 +361,18 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             timing["load_s"] = time.perf_counter() - t0
             bar.set_postfix_str(f"loaded {S} images")
             bar.update()
+            if ba_run is not None:
+                try:
+                    ba_run.prepare((H, W))
+                except ValueError as e:
+                    raise UserError(f"--ba: {e}; use --ba-tracker opencv or a larger --resolution") from e
             # 5. inference
             t0 = time.perf_counter()
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
-            with torch.inference_mode(), autocast_for(device):
-                pred = model(images.to(device))
+            with torch.inference_mode(), autocast_for(device), \
+                    (ba_run.tracking(images) if ba_run else contextlib.nullcontext()) as query_points:
+                pred = model(images.to(device), query_points=query_points)  # query points: --ba's track head
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             timing["inference_s"] = time.perf_counter() - t0
@@ -370,7 +391,15 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                 "depth": pred["depth"][0, ..., 0].float().cpu().numpy(),
                 "depth_conf": pred["depth_conf"][0].float().cpu().numpy(),
             }
-            exported = write_outputs(results.staging, result, names, infos, args)
+            ba = None
+            if ba_run is not None:
+                t1 = time.perf_counter()
+                if args.ba_shared_camera == "auto":
+                    ba_run.options = replace(ba_run.options, shared_camera=len({i.original_hw for i in infos}) == 1)
+                ba = ba_run.refine(result["images"], result["extrinsics"], result["intrinsics"], pred)
+                result["extrinsics"], result["intrinsics"] = ba.extrinsics, ba.intrinsics
+                timing["ba_s"] = time.perf_counter() - t1
+            exported = write_outputs(results.staging, result, names, infos, args, ba=ba)
             timing["export_s"] = time.perf_counter() - t0
             timing["total_s"] = time.perf_counter() - t_start
             bar.update()
@@ -390,6 +419,8 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                            "sparse_per_frame_budget": args.sparse_points_per_frame,
                            "conf_threshold": args.conf_threshold},
                 "colmap_format": args.colmap_format,
+                "ba": _ba_summary(ba),
+                "glb": exported.get("glb"),
                 "timing_s": timing,
                 "peak_memory_mib": _peak_memory_mib(device),
                 "memory_plan": mem.to_dict(),
@@ -414,6 +445,33 @@ def _plan_memory(cfg, merge, S: int, H: int, W: int, device, precision: str, mod
                       where=str(device))
     except InsufficientMemory as e:
         raise UserError(f"{e}. Use --max-frames, --stride or a lower --resolution") from None
+
+
+def _check_extras(args: argparse.Namespace):
+    """Refuse --ba / --glb before anything runs when their optional packages are missing; --ba's options."""
+    if getattr(args, "glb", False):
+        from .io.glb import require_trimesh
+        try:
+            require_trimesh()
+        except ImportError as e:
+            raise UserError(f"--glb: {e}") from e
+    if not getattr(args, "ba", False):
+        return None
+    from .ba import BAOptions, require_pycolmap
+    try:
+        require_pycolmap()
+    except ImportError as e:
+        raise UserError(f"--ba: {e}") from e
+    return BAOptions(query_frames=args.ba_query_frames, keypoints_per_frame=args.ba_keypoints,
+                     detector=args.ba_detector, tracker=args.ba_tracker, max_reproj_error=args.ba_max_error,
+                     refine_focal_length=args.ba_refine_focal, shared_camera=args.ba_shared_camera == "on")
+
+
+def _ba_summary(ba) -> dict | None:
+    """summary.json's "ba": tracks used, reprojection error before/after, time, options."""
+    if ba is None:
+        return None
+    return {"points": int(len(ba.points)), **ba.stats}
 
 
 def _check_fov(pose_enc, names: list[str]) -> None:
@@ -513,8 +571,12 @@ def _atomic_json(path: Path, data: Any) -> None:
         f.write(json.dumps(data, indent=1, default=str))
 
 
-def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], args: argparse.Namespace) -> dict:
-    """points.ply, sparse/0 (COLMAP), cameras.json and depth/ into `out`, each file atomically.
+def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], args: argparse.Namespace,
+                  ba=None) -> dict:
+    """points.ply, sparse/0 (COLMAP), cameras.json, depth/, images/ (and scene.glb) into `out`, atomically.
+
+    With ``ba`` (a :class:`litevggt.ba.BAResult`), the COLMAP model holds its triangulated points with
+    their observations (and one shared camera when it adjusted one); the cameras in ``r`` are its refined ones.
 
     Cameras are written for the original photos (``--cameras original``, the default: the resize,
     crop and padding undone, so COLMAP / gsplat / nerfstudio can use the photos as they are) or for
@@ -523,7 +585,8 @@ def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], ar
     """
     import numpy as np
 
-    from .io import colmap_image_names, points_from_depth, write_cameras_json, write_colmap_model, write_depth, write_ply
+    from .io import (ColmapTracks, colmap_image_names, points_from_depth, write_cameras_json, write_colmap_model,
+                     write_depth, write_input_images, write_ply)
 
     colors_src = (np.clip(r["images"], 0, 1) * 255).round().astype(np.uint8)
     E, K_model = r["extrinsics"], r["intrinsics"]
@@ -533,6 +596,8 @@ def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], ar
     write_ply(out / "points.ply", pts, cols)
     sp, sc = points_from_depth(r["depth"], E, K_model, colors_src, conf=r["depth_conf"],
                                conf_threshold=args.conf_threshold, max_points_per_frame=args.sparse_points_per_frame)
+    tracks = errors = None
+    shared = ba is not None and ba.applied and ba.stats["options"]["shared_camera"]
     colmap_names = colmap_image_names(names)
     K_orig = np.stack([info.intrinsics_to_original(K_model[i]) for i, info in enumerate(infos)])  # [S, 3, 3]
     orig_hw = np.array([info.original_hw for info in infos])  # [S, 2]
@@ -540,8 +605,17 @@ def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], ar
         K_out, hw_out = K_orig, orig_hw
     else:
         K_out, hw_out = K_model, np.array([[H, W]] * S)
-    write_colmap_model(out / "sparse" / "0", E, K_out, hw_out, colmap_names, sp, sc,
-                       binary=args.colmap_format == "bin")
+    if ba is not None and len(ba.points):  # the bundle-adjusted points, with their observations
+        xy = ba.xy.copy()
+        if args.cameras == "original":
+            for i, info in enumerate(infos):  # per frame: model pixels -> original pixels
+                xy[ba.frame_index == i] = info.processed_to_original(ba.xy[ba.frame_index == i])
+        sp, sc, errors = ba.points, ba.colors, ba.errors
+        tracks = ColmapTracks(ba.point_index, ba.frame_index, xy)
+    if shared:  # equal up to rounding after the per-frame conversion to the original photos
+        K_out = np.broadcast_to(K_out.mean(0), K_out.shape).copy()
+    write_colmap_model(out / "sparse" / "0", E, K_out, hw_out, colmap_names, sp, sc, tracks=tracks, errors=errors,
+                       binary=args.colmap_format == "bin", shared_camera=shared and len({tuple(h) for h in hw_out}) == 1)
     extra = [{"original_name": names[i], "colmap_name": colmap_names[i],
               "original_hw": [int(v) for v in orig_hw[i]], "original_intrinsics": K_orig[i].tolist(),
               "model_hw": [H, W], "model_intrinsics": K_model[i].tolist(),
@@ -551,7 +625,12 @@ def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], ar
             "depth_maps": "depth/ and conf/ are at the model's resolution (model_hw): use model_intrinsics with them"}
     write_cameras_json(out / "cameras.json", E, K_out, names, hw_out, frame_extra=extra, meta=meta)
     write_depth(out, names, r["depth"], r["depth_conf"])  # depth/NAME.npy + .png, conf/NAME.npy
-    return {"colmap_names": colmap_names, "dense_points": int(len(pts)), "sparse_points": int(len(sp))}
+    write_input_images(out, names, colors_src)  # images/NAME.jpg: what the model saw (for litevggt view)
+    glb = None
+    if getattr(args, "glb", False):
+        from .io.glb import write_glb
+        glb = write_glb(out / "scene.glb", pts, cols, E, K_model, (H, W), max_points=args.glb_max_points)
+    return {"colmap_names": colmap_names, "dense_points": int(len(pts)), "sparse_points": int(len(sp)), "glb": glb}
 
 
 # ---------------------------------------------------------------------------------------- demo / info
@@ -664,6 +743,23 @@ def describe_checkpoint(source: str, config: str | None = None, no_points_head: 
     return res
 
 
+def view(args: argparse.Namespace) -> int:
+    """``litevggt view DIR``: serve the folder until Ctrl-C (see :mod:`litevggt.viewer`)."""
+    try:
+        from .viewer import NotAResult, serve
+        viewer = serve(args.dir, host=args.host, port=args.port, max_points=args.max_points)
+    except ImportError as e:
+        raise UserError(str(e)) from e
+    except NotAResult as e:
+        raise UserError(str(e)) from e
+    print(f"litevggt view: serving {args.dir} at {viewer.url} (Ctrl-C to stop)", flush=True)
+    try:
+        viewer.wait()
+    finally:
+        viewer.stop()
+    return 0
+
+
 def info(args: argparse.Namespace) -> dict:
     from .checkpoint import CheckpointError
 
@@ -704,6 +800,25 @@ def build_parser() -> argparse.ArgumentParser:
                        help="points per frame in the COLMAP model (after --conf-threshold; default 2000)")
         p.add_argument("--overwrite", action="store_true",
                        help="replace an earlier litevggt result in --out as a whole (other folders are never replaced)")
+        b = p.add_argument_group("bundle adjustment (--ba; pip install 'litevggt[ba]'; see litevggt.ba)")
+        b.add_argument("--ba", action="store_true", help="refine the cameras with tracks and pycolmap's bundle adjustment")
+        b.add_argument("--ba-tracker", default="auto", choices=["auto", "head", "opencv"],
+                       help="auto (default): the track head when the checkpoint has trained track-head weights, "
+                            "else OpenCV's Lucas-Kanade flow")
+        b.add_argument("--ba-query-frames", type=_int_at_least(1), default=4, help="frames to detect keypoints in (4)")
+        b.add_argument("--ba-keypoints", type=_int_at_least(1), default=512, help="keypoints per query frame (512)")
+        b.add_argument("--ba-detector", default="gftt", choices=["gftt", "sift", "orb"],
+                       help="OpenCV detector (gftt: Shi-Tomasi corners)")
+        b.add_argument("--ba-max-error", type=_positive_float, default=8.0,
+                       help="drop observations farther than this many pixels (model resolution) from their "
+                            "triangulated point's projection (8)")
+        b.add_argument("--ba-shared-camera", default="auto", choices=["auto", "on", "off"],
+                       help="one set of intrinsics for all frames; auto: when all inputs have the same size")
+        b.add_argument("--ba-refine-focal", action="store_true", help="also refine the focal lengths")
+        g = p.add_argument_group("GLB scene (--glb; pip install 'litevggt[glb]')")
+        g.add_argument("--glb", action="store_true", help="also write scene.glb: coloured points and camera frustums")
+        g.add_argument("--glb-max-points", type=_int_at_least(1), default=500_000,
+                       help="at most this many points in scene.glb (500000)")
 
     r = sub.add_parser("reconstruct", help="reconstruct a scene from images or a video", parents=[glob])
     r.add_argument("input", help="folder of images, a glob, a text file listing images, or a video")
@@ -728,6 +843,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("ckpt")
     i.add_argument("--config", help="check against this architecture instead of the presets")
     i.add_argument("--no-points-head", action="store_true", help="check as `reconstruct --no-points-head` would")
+    v = sub.add_parser("view", help="serve a reconstruct output folder in the browser (pip install 'litevggt[viewer]')",
+                       parents=[glob])
+    v.add_argument("dir", help="an output folder of litevggt reconstruct")
+    v.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1; 0.0.0.0 for other machines)")
+    v.add_argument("--port", type=_int_at_least(0), default=8080, help="port (8080; the next free one if taken)")
+    v.add_argument("--max-points", type=_int_at_least(1), default=300_000, help="points sent to the browser (300000)")
     sub.add_parser("bench", help="speed/memory benchmark (see litevggt bench --help)", add_help=False)
     sub.add_parser("eval", help="the paper's evaluations on a dataset folder (see litevggt eval --help)", add_help=False)
     sub.add_parser("train", help="fine-tune or train with merging active (see litevggt train --help)", add_help=False)
@@ -784,6 +905,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 s = reconstruct(args, ctx)
             elif args.command == "demo":
                 s = demo(args, ctx)
+            elif args.command == "view":
+                return view(args)
             else:
                 info(args)
                 return 0
@@ -791,7 +914,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             t = s["timing_s"]
             print(f"wrote {args.out}: {s['input']['frames']} frames, inference {t['inference_s']:.2f}s, "
                   f"export {t['export_s']:.2f}s; points.ply ({s['points']['dense']} points), sparse/0 "
-                  f"({args.colmap_format}, {s['points']['sparse']} points), cameras.json, depth/, summary.json")
+                  f"({args.colmap_format}, {s['points']['sparse']} points), cameras.json, depth/, summary.json"
+                  + (f", scene.glb ({s['glb']['points']} points, {s['glb']['cameras']} cameras)" if s.get("glb") else ""))
+            if s.get("ba"):
+                b = s["ba"]
+                print(f"bundle adjustment ({b['tracker']}): {b['tracks_used']} of {b['tracks']} tracks, reprojection "
+                      f"error {b['reproj_error_before_px']['mean']:.3f} -> {b['reproj_error_after_px']['mean']:.3f} px, "
+                      f"{b['time_s']:.2f}s" + ("" if b["applied"] else f"; not applied: {b['reason']}"))
         return 0
     except (KeyboardInterrupt, Exception) as e:
         res = ctx.results

@@ -29,6 +29,7 @@ from .export import (
     unique_stems,
     write_cameras_json,
     write_depth,
+    write_input_images,
 )
 from .ply import read_ply, read_ply_vertices, write_ply
 
@@ -38,5 +39,5 @@ __all__ = [
     "write_colmap_text", "read_colmap_text", "write_colmap_binary", "read_colmap_binary", "read_colmap_records",
     "write_colmap_model", "read_colmap_model", "colmap_image_names",
     "ColmapCamera", "ColmapImage", "ColmapPoints3D", "ColmapTracks", "ColmapModel", "PIXEL_CENTER_OFFSET",
-    "write_cameras_json", "read_cameras_json", "write_depth", "read_depth_preview", "points_from_depth",
+    "write_cameras_json", "read_cameras_json", "write_depth", "write_input_images", "read_depth_preview", "points_from_depth",
 ]

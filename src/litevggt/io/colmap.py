@@ -984,6 +984,7 @@ def write_colmap_model(
     tracks: Optional[ColmapTracks] = None,
     errors: Any = None,
     binary: bool = True,
+    shared_camera: bool = False,
 ) -> None:
     """Write litevggt cameras and a point cloud as a COLMAP model (see the module conventions).
 
@@ -1009,6 +1010,8 @@ def write_colmap_model(
             without it every image has no 2D points and every track is empty.
         errors: ``[M]`` reprojection errors, or None for COLMAP's "unknown" (``-1``).
         binary: write the binary model (default) or, if False, the text model.
+        shared_camera: write one camera (id 1) that every image uses, instead of one per image; the
+            frames' intrinsics and sizes must then be equal (to 1e-9 relative).
 
     Raises:
         ValueError: wrong shapes, non-rotations, skewed intrinsics, bad tracks, a name with whitespace
@@ -1042,10 +1045,12 @@ def write_colmap_model(
     wxyz = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)  # [S, 4] COLMAP order
     wxyz /= np.linalg.norm(wxyz, axis=1, keepdims=True)
 
+    if shared_camera and S and not (np.allclose(K, K[:1], rtol=1e-9, atol=0) and (hw == hw[:1]).all()):
+        raise ValueError("shared_camera=True needs equal intrinsics and image sizes in every frame")
     cameras = [
         ColmapCamera(i + 1, "PINHOLE", int(hw[i, 1]), int(hw[i, 0]),
                      [K[i, 0, 0], K[i, 1, 1], K[i, 0, 2] + PIXEL_CENTER_OFFSET, K[i, 1, 2] + PIXEL_CENTER_OFFSET])
-        for i in range(S)  # per frame
+        for i in range(1 if shared_camera and S else S)  # per frame (or the one shared camera)
     ]
 
     # observations: per image, in the given order; per point, in the given order
@@ -1073,7 +1078,7 @@ def write_colmap_model(
     images = []
     for i in range(S):  # per frame
         sel = by_frame[frame_offsets[i]: frame_offsets[i + 1]]
-        images.append(ColmapImage(i + 1, wxyz[i], E[i, :, 3], i + 1, names[i],
+        images.append(ColmapImage(i + 1, wxyz[i], E[i, :, 3], 1 if shared_camera else i + 1, names[i],
                                   xy[sel] + PIXEL_CENTER_OFFSET, p_idx[sel] + 1))
 
     by_point = np.argsort(p_idx, kind="stable")  # [K]

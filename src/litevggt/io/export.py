@@ -40,6 +40,7 @@ __all__ = [
     "write_depth",
     "read_depth_preview",
     "points_from_depth",
+    "write_input_images",
 ]
 
 # A valid depth pixel is stored as 1..65535 in the preview PNG; 0 marks an invalid pixel.
@@ -484,3 +485,20 @@ def points_from_depth(
         colors = colors_uint8(img[s, v, u], "images")  # [M, 3]
     logger.debug("points_from_depth: kept %d of %d pixels", idx.size, d.size)
     return points, colors
+
+
+def write_input_images(folder: PathLike, names: Sequence[str], images: Any, quality: int = 90) -> List[str]:
+    """``images/STEM.jpg``: the images the model saw (``[S, H, W, 3]`` RGB, uint8 or float in [0, 1]),
+    named like ``depth/`` (:func:`unique_stems`), so that viewers can colour the depth maps. Returns the stems."""
+    imgs = colors_uint8(to_numpy(images, "images"), "images")  # [S, H, W, 3] uint8
+    if imgs.ndim != 4 or imgs.shape[-1] != 3:
+        raise ValueError(f"images must be [S, H, W, 3]; got {tuple(imgs.shape)}")
+    stems = unique_stems(check_names(names, imgs.shape[0]))
+    (Path(folder) / "images").mkdir(parents=True, exist_ok=True)
+    for i, stem in enumerate(stems):  # per frame
+        ok, enc = cv2.imencode(".jpg", cv2.cvtColor(imgs[i], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        if not ok:
+            raise ValueError(f"OpenCV could not encode image {i} ({names[i]!r}) as JPEG")
+        with atomic_write(Path(folder) / "images" / f"{stem}.jpg", "wb") as f:
+            f.write(enc.tobytes())
+    return stems
