@@ -31,3 +31,13 @@ for S in 200 1000; do
     --frames "$S" --scopes full --repeats 0 --variants $V --out "$OUT/memory_vggt1b_cuda_S$S.json" \
     2>&1 | tee "$OUT/memory_S$S.log" || echo "memory check at $S frames stopped (timeout or error)"
 done
+# Sequence-parallel inference (issue 17), only where several GPUs exist: NCCL, one process per GPU. Equality with
+# one process (tiny model, float32), then VGGT-1B-architecture time and bytes per global layer at 200 frames.
+NGPU=$(python -c "import torch; print(torch.cuda.device_count())" 2>/dev/null || echo 0)
+if [ "$NGPU" -ge 2 ]; then
+  timeout 420 python -m torch.distributed.run --standalone --nproc-per-node "$NGPU" scripts/sp_check.py \
+    --frames 200 --out "$OUT/sp_nccl_x$NGPU.json" 2>&1 | tee "$OUT/sp_nccl.log" \
+    || echo "sequence-parallel check stopped (timeout or error)"
+else
+  echo "sequence-parallel (NCCL) check skipped: $NGPU GPU(s) here, it needs 2 or more"
+fi

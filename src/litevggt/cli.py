@@ -45,6 +45,7 @@ class RunContext:
     """What `main` needs to know about a run to report an interruption truthfully."""
 
     results: "ResultDir | None" = None
+    parallel: Any = None  # litevggt.distributed.launch.ParallelRun under torchrun (WORLD_SIZE > 1)
 
 
 # ---------------------------------------------------------------------------------------- flags
@@ -300,7 +301,11 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     ctx = ctx or RunContext()
     t_start = time.perf_counter()
     # 1. flags, output folder, configuration and checkpoint source: no image is read yet
-    results = ResultDir(Path(args.out), args.overwrite)
+    from .distributed.launch import parallel_from_env
+
+    par = ctx.parallel = parallel_from_env(args.device)  # torchrun: frames sharded, rank 0 writes; else None
+    results = ResultDir(Path(args.out), args.overwrite) if par is None else \
+        par.results(lambda: ResultDir(Path(args.out), args.overwrite))
     ckpt, cfg = resolve_model(args)
     have_ckpt = ckpt is not None
     args.resolution = args.resolution or cfg.img_size
@@ -310,7 +315,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     if not (cfg.enable_camera and cfg.enable_depth):
         raise UserError("reconstruct needs the camera and depth heads; the configuration disables "
                         + ("the camera head" if not cfg.enable_camera else "the depth head"))
-    device = pick_device(args.device)
+    device = pick_device(args.device) if par is None else par.device
     ba_options = _check_extras(args)
     merge = {"ga": MergeConfig(), "naive": MergeConfig.naive(), "none": MergeConfig.none()}[args.merge]
     precision = "autocast" if device.type == "cuda" else "fp32"  # what step 5 runs
@@ -322,12 +327,15 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
         S = plan.count
         if plan.first_hw is not None and S:
             H, W = (args.resolution, args.resolution) if args.pad_mixed else processed_hw(plan.first_hw, args.resolution)
-            _plan_memory(cfg, merge, S, H, W, device, precision, args.low_memory, weights_loaded=False)
+            _plan_memory(cfg, merge, S if par is None else par.share(S), H, W, device, precision, args.low_memory,
+                         weights_loaded=False)
             need = output_bytes(S, H, W, args.conf_threshold, args.sparse_points_per_frame)
         else:
             need = 1 << 20
         results.prepare(need)
         ctx.results = results
+        if par is not None:
+            par.checkpoint()  # rank 0's output folder is ready (or its failure ends every rank here)
         try:
             # 3. the model: checkpoint read and checked (keys, shapes, finiteness) before any image is loaded
             bar = tqdm(total=4, desc="reconstruct", unit="stage", leave=False,
@@ -346,7 +354,10 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             t0 = time.perf_counter()
             paths = plan.paths if plan.video is None else \
                 extract_video_frames(plan.video, args.stride, args.max_frames, Path(tmp) / "video")
-            images, infos = load_and_preprocess_images(paths, mode="crop", target_size=args.resolution, return_info=True)
+            images, infos = load_and_preprocess_images(paths if par is None else paths[par.frames(len(paths))],
+                                                       mode="crop", target_size=args.resolution, return_info=True)
+            if par is not None:  # every rank read its frames: every rank's infos, for the checks and the export
+                infos = [i for part in par.checkpoint(infos) for i in part]
             distinct = sorted({tuple(i.content_hw) for i in infos})
             if len(distinct) > 1 and not args.pad_mixed:
                 raise UserError(f"the {len(paths)} images have {len(distinct)} different sizes after resizing "
@@ -372,13 +383,20 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                 torch.cuda.reset_peak_memory_stats(device)
             with torch.inference_mode(), autocast_for(device), \
                     (ba_run.tracking(images) if ba_run else contextlib.nullcontext()) as query_points:
-                pred = model(images.to(device), query_points=query_points)  # query points: --ba's track head
+                if par is None:
+                    pred = model(images.to(device), query_points=query_points)  # query points: --ba's track head
+                else:  # this rank's frames; the whole scene's predictions and images on rank 0, None elsewhere
+                    pred = par.predict(model, images.to(device), query_points)
+            if par is not None:
+                if not par.is_main:
+                    return par.finish()  # rank 0 writes; its commit (or failure) ends this rank
+                images, S = pred["images"][0], pred["images"].shape[1]
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             timing["inference_s"] = time.perf_counter() - t0
             bar.set_postfix_str("inference done")
             bar.update()
-            stats = model.last_merge_stats
+            stats = model.last_merge_stats if par is None else par.stats
             names = [p.name for p in paths]
             _check_fov(pred["pose_enc"][0], names)
             # 6. export into the staging folder, then swap it in
@@ -430,6 +448,8 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             }
             _atomic_json(results.staging / RESULT_MARKER, summary)
             results.commit()
+            if par is not None:
+                par.checkpoint()  # the other ranks wait for the commit
         finally:
             results.abort()  # no-op after commit
     return summary
@@ -910,7 +930,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 info(args)
                 return 0
-        if not args.quiet:
+        if not args.quiet and (ctx.parallel is None or ctx.parallel.is_main):
             t = s["timing_s"]
             print(f"wrote {args.out}: {s['input']['frames']} frames, inference {t['inference_s']:.2f}s, "
                   f"export {t['export_s']:.2f}s; points.ply ({s['points']['dense']} points), sparse/0 "
@@ -934,4 +954,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         left = res.state() if res is not None else f"nothing was written to {args.out!r}" \
             if hasattr(args, "out") else "nothing was written"
+        if ctx.parallel is not None:  # torchrun: one line for the job (the first failing rank's), peers quiet
+            return ctx.parallel.fail(e, debug=args.debug, usage=(UserError,), interrupted=left, explain=explain)
         return exit_code(e, "litevggt", debug=args.debug, usage=(UserError,), interrupted=left, explain=explain)
+    finally:
+        if ctx.parallel is not None:
+            ctx.parallel.close()

@@ -1,0 +1,210 @@
+"""Sequence-parallel inference (litevggt.distributed): gloo processes on the CPU equal one process.
+
+Each spawned rank runs the single-process forward on all frames and the sharded forward on its own
+frames, and reports the largest relative difference per output and whether each merge plan equals
+the single-process plan; one spawn per world size runs every case (process start-up dominates).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import litevggt
+from litevggt import MergeConfig, VGGTConfig
+from litevggt.distributed import frame_range, run_local, shard, shard_counts
+from litevggt.testing import randomize_weights
+
+KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+TOL = 1e-5
+
+# name -> (merge or None, B, S, H, W)
+CASES = {
+    "vanilla": (None, 2, 5, 56, 70),
+    "lite": (MergeConfig(recompute_layers=(0, 2)), 2, 5, 56, 70),
+    "lite_square_b1": (MergeConfig(), 1, 4, 56, 56),
+    "paper_padded": (MergeConfig.paper(protect_ratio=0.3, size_weighted=True), 2, 5, 70, 56),
+    "naive_random": (MergeConfig.naive(matching="random"), 2, 3, 56, 70),
+    "window": (MergeConfig(frame_window=1, start_layer=1, recompute_layers=(1, 3)), 1, 5, 56, 70),
+}
+
+
+def _model(merge):
+    cfg = VGGTConfig.tiny(enable_track=False)
+    model = litevggt.VGGT(cfg) if merge is None else litevggt.LiteVGGT(cfg, merge)
+    return randomize_weights(model, 0).eval()
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-12))
+
+
+def _compare(rank: int, world: int, names: list[str]) -> dict:
+    """One rank: every case, sharded vs single process."""
+    out = {}
+    for name in names:
+        merge, B, S, H, W = CASES[name]
+        model = _model(merge)
+        images = torch.rand(B, S, 3, H, W, generator=torch.Generator().manual_seed(1))
+        s0, s1 = frame_range(S, rank, world)
+        with torch.inference_mode():
+            ref = model(images)
+            ref_stats = getattr(model, "last_merge_stats", None)
+            sp = shard(model)
+            pred = sp(images[:, s0:s1])
+            full = sp.gather(pred)
+        res = {"rel": {k: _rel(pred[k], ref[k][:, s0:s1]) for k in KEYS}, "plans": {}}
+        if full is not None:
+            res["full_rel"] = {k: _rel(full[k], ref[k]) for k in KEYS}
+            res["full_shapes"] = {k: list(full[k].shape) for k in KEYS}
+        stats = sp.last_stats
+        if merge is not None:
+            P = model.aggregator.patch_start_idx + (H // 14) * (W // 14)
+            assert sorted(stats.plans) == sorted(ref_stats.plans), (stats.plans.keys(), ref_stats.plans.keys())
+            for layer, plan in stats.plans.items():
+                rp = ref_stats.plans[layer]
+                same_assign = torch.equal(plan.local_assign(), rp.assign[:, s0 * P:s1 * P])
+                real = plan.global_slot >= 0
+                same_sizes = torch.equal(plan.sizes[real], rp.sizes.gather(1, plan.global_slot.clamp_min(0))[real])
+                same_part = torch.equal(plan.partition.kept_idx, rp.partition.kept_idx)
+                res["plans"][layer] = same_assign and same_sizes and same_part
+            res["tokens"] = stats.tokens_per_layer == ref_stats.tokens_per_layer
+            res["padded"] = any(p.partition.padded for p in stats.plans.values())
+        res["comm"] = stats.comm.to_dict()
+        out[name] = res
+    return out
+
+
+@pytest.fixture(scope="module")
+def two_ranks():
+    return run_local(_compare, 2, sorted(CASES))
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_two_ranks_equal_one_process(two_ranks, name):
+    """B = 2 and non-square frames in most cases, S odd (shards of 3 and 2 frames)."""
+    for rank, res in enumerate(two_ranks):
+        r = res[name]
+        for k, v in r["rel"].items():
+            assert v <= TOL, (name, rank, k, v)
+        if CASES[name][0] is not None:
+            assert r["plans"] and all(r["plans"].values()), (name, rank, r["plans"])
+            assert r["tokens"]
+    full = two_ranks[0][name]
+    B, S = CASES[name][1:3]
+    assert all(v <= TOL for v in full["full_rel"].values()), full["full_rel"]
+    assert full["full_shapes"]["depth"][:2] == [B, S]
+    assert "full_rel" not in two_ranks[1][name]
+
+
+def test_padded_plan_is_exercised(two_ranks):
+    """The paper-order case with 30% protection has fully protected cells: padded slots are covered."""
+    assert two_ranks[0]["paper_padded"]["padded"]
+
+
+def test_merged_layers_send_less_than_vanilla(two_ranks):
+    """O(K*C) per merged layer against O(N*C) keys and values."""
+    lite = two_ranks[0]["lite"]["comm"]["layers"]
+    vanilla = two_ranks[0]["vanilla"]["comm"]["layers"]
+    assert set(vanilla[1]) == {"kv"}
+    assert {"merged_kv", "merge_partials", "merged_out"} <= set(lite[1])
+    assert sum(lite[1].values()) < sum(vanilla[1].values())
+
+
+def test_three_ranks_equal_one_process():
+    res = run_local(_compare, 3, ["lite", "vanilla"])
+    for rank, r in enumerate(res):
+        for name in ("lite", "vanilla"):
+            assert all(v <= TOL for v in r[name]["rel"].values()), (rank, name, r[name]["rel"])
+        assert all(r["lite"]["plans"].values())
+
+
+def test_shard_counts():
+    assert shard_counts(5, 2) == (3, 2)
+    assert shard_counts(7, 3) == (3, 2, 2)
+    assert [frame_range(7, r, 3) for r in range(3)] == [(0, 3), (3, 5), (5, 7)]
+    with pytest.raises(ValueError, match="rank"):
+        frame_range(4, 2, 2)
+
+
+# ---------------------------------------------------------------------------------------- the command line
+def _torchrun(args: list[str], nproc: int = 2) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
+                           "-m", "litevggt", *args], capture_output=True, text=True, env=env, timeout=240)
+
+
+def _cli_args(src: Path, out: Path) -> list[str]:
+    return ["--quiet", "reconstruct", str(src), "--out", str(out), "--config", "tiny", "--resolution", "56",
+            "--device", "cpu", "--max-frames", "3"]
+
+
+def test_cli_under_torchrun_writes_what_one_process_writes(scene_dir, tmp_path, capsys):
+    """Three frames over two ranks: the same files, cameras and depth maps equal to 1e-5 (relative)."""
+    from litevggt.cli import main
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(_cli_args(scene_dir, one)) == 0
+    r = _torchrun(_cli_args(scene_dir, two))
+    assert r.returncode == 0, r.stderr[-3000:]
+    files = sorted(str(p.relative_to(one)) for p in one.rglob("*") if p.is_file())
+    assert files == sorted(str(p.relative_to(two)) for p in two.rglob("*") if p.is_file())
+    a, b = (json.loads((d / "cameras.json").read_text()) for d in (one, two))
+    assert a.keys() == b.keys() and a["frames"] if "frames" in a else True
+    flat_a, flat_b = (np.asarray(_numbers(x), dtype=np.float64) for x in (a, b))
+    assert flat_a.shape == flat_b.shape and flat_a.size > 0
+    np.testing.assert_allclose(flat_b, flat_a, rtol=1e-5, atol=1e-6)
+    depth = sorted((one / "depth").glob("*.npy"))
+    assert len(depth) == 3
+    for f in depth:
+        x, y = np.load(f), np.load(two / "depth" / f.name)
+        assert np.abs(x - y).max() <= 1e-5 * np.abs(x).max(), f.name
+    summary = json.loads((two / "summary.json").read_text())
+    assert summary["input"]["frames"] == 3 and summary["tokens"]["counts"] == [2, 1]
+
+
+def _numbers(x) -> list[float]:
+    if isinstance(x, dict):
+        return [v for k in sorted(x) for v in _numbers(x[k])]
+    if isinstance(x, list):
+        return [v for e in x for v in _numbers(e)]
+    return [float(x)] if isinstance(x, (int, float)) and not isinstance(x, bool) else []
+
+
+def test_cli_failure_on_one_rank_ends_all_with_one_message(scene_dir, tmp_path):
+    """A corrupt image in rank 1's frames: exit code 2 everywhere, one litevggt line, no output folder."""
+    import shutil
+
+    src = tmp_path / "scene"
+    shutil.copytree(scene_dir, src)
+    (src / sorted(p.name for p in src.glob("*.png"))[2]).write_bytes(b"not an image")
+    out = tmp_path / "out"
+    r = _torchrun(_cli_args(src, out))
+    assert r.returncode != 0
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("litevggt (rank")]
+    assert len(lines) == 1 and "rank 1/2): error:" in lines[0] and "could not be decoded" in lines[0], r.stderr[-2000:]
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if "litevggt-new" in p.name]
+
+
+def test_more_ranks_than_frames_is_refused(tmp_path):
+    """World size larger than S: one clear error from the sharded model on every rank alike."""
+    res = run_local(_too_many_ranks, 3)
+    assert all("at least one frame on every rank" in r for r in res), res
+
+
+def _too_many_ranks(rank: int, world: int) -> str:
+    model = _model(None)
+    images = torch.rand(1, 1 if rank < 2 else 0, 3, 56, 56)
+    try:
+        with torch.inference_mode():
+            shard(model)(images)
+    except ValueError as e:
+        return str(e)
+    return "no error"
