@@ -8,7 +8,8 @@ high-water mark after the model and the images exist, so the growth is the forwa
 mmap threshold is fixed so that freed tensors leave the resident set). Two
 scopes: the aggregator alone (what low-memory mode changes: blocks and taps) and the whole model
 (heads and their dense outputs included). Times are the aggregator's, best of ``--repeats`` warm
-calls, variants interleaved; quote ratios, not seconds.
+calls; the low-memory variants' time ratios come from one process that alternates the normal and the
+low-memory forward of the same model (fair under shared load); quote ratios, not seconds.
 
     python scripts/bench_memory.py                          # cpu preset, 384 frames (minutes)
     python scripts/bench_memory.py --frames 64 --out /tmp/m.json   # quick
@@ -112,6 +113,39 @@ def child(args) -> None:
                       "times_s": times, "checksum": check}))
 
 
+def timing_child(args) -> None:
+    """One model, the normal and the low-memory aggregator forward alternately (fair under shared load)."""
+    import torch
+
+    import litevggt
+    from litevggt import MergeConfig
+    from litevggt.bench import PRESETS
+    from litevggt.lowmem import LowMemoryConfig
+    from litevggt.testing import randomize_weights
+
+    torch.set_num_threads(args.threads)
+    make_cfg, _, _ = PRESETS[args.preset]
+    merge_name, lm = VARIANTS[args.timing]
+    merge = None if merge_name == "none" else MergeConfig()
+    model = litevggt.VGGT(make_cfg()) if merge is None else litevggt.LiteVGGT(make_cfg(), merge)
+    randomize_weights(model, 0).eval()
+    kw = dict(lm)
+    if "tap_dtype" in kw:
+        kw["tap_dtype"] = getattr(torch, kw["tap_dtype"])
+    low = LowMemoryConfig(**kw)
+    H, W = args.hw
+    images = torch.rand(1, args.frames, 3, H, W, generator=torch.Generator().manual_seed(0))
+    times = {"normal": [], "low": []}
+    with torch.inference_mode():
+        for _ in range(args.repeats):
+            for mode in ("normal", "low"):
+                model.aggregator.low_memory = None if mode == "normal" else low
+                t0 = time.perf_counter()
+                model.aggregator(images)
+                times[mode].append(time.perf_counter() - t0)
+    print(json.dumps(times))
+
+
 def predictions(args, frames: int | None = None, big: bool = True) -> dict:
     import torch
 
@@ -180,11 +214,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/memory_cpu.json")
     ap.add_argument("--child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
+    ap.add_argument("--timing", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
     ap.add_argument("--scope", choices=["aggregator", "full"], default="aggregator", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     args.hw = (args.size[0], args.size[-1])
     if args.child:
         child(args)
+        return 0
+    if args.timing:
+        timing_child(args)
         return 0
     def measure(name: str, scope: str, frames: int, repeats: int) -> dict:
         cmd = [sys.executable, __file__, "--child", name, "--scope", scope, "--preset", args.preset,
@@ -207,6 +245,19 @@ def main(argv=None) -> int:
             results[name][scope] = measure(name, scope, args.frames, args.repeats)
             if args.calibrate:
                 baseline[name][scope] = measure(name, scope, 1, 0)
+    timings: dict = {}
+    if args.device == "cpu" and args.repeats > 0:
+        for name in args.variants:
+            if VARIANTS[name][1] is None:
+                continue
+            cmd = [sys.executable, __file__, "--timing", name, "--preset", args.preset, "--frames", str(args.frames),
+                   "--size", *map(str, args.hw), "--threads", str(args.threads), "--repeats", str(args.repeats)]
+            res = subprocess.run(cmd, capture_output=True, text=True,
+                                 env=dict(os.environ, OMP_NUM_THREADS=str(args.threads)))
+            if res.returncode:
+                raise SystemExit(f"timing {name} failed:\n{res.stderr}")
+            timings[name] = json.loads(res.stdout.strip().splitlines()[-1])
+            print("timing", name, timings[name], flush=True)
     pred = predictions(args)
     one = predictions(args, frames=1, big=False) if args.calibrate else None
     rows = {}
@@ -240,8 +291,13 @@ def main(argv=None) -> int:
             continue
         r["aggregator_peak_vs_vggt_star"] = r["aggregator_peak_mib"] / base["aggregator_peak_mib"]
         r["full_peak_vs_vggt_star"] = r["full_peak_mib"] / base["full_peak_mib"]
-        ref = lite if name.startswith("lite") else base
-        r["time_vs_normal"] = r["aggregator_time_s"] / ref["aggregator_time_s"]
+        if name in timings:  # same process, alternating with the normal forward: the fair ratio
+            t = timings[name]
+            r["time_vs_normal"] = min(t["low"]) / min(t["normal"])
+            r["timing_s"] = t
+        else:
+            ref = lite if name.startswith("lite") else base
+            r["time_vs_normal"] = r["aggregator_time_s"] / ref["aggregator_time_s"]
         r["aggregator_prediction_error"] = r["aggregator_predicted_mib"] / r["aggregator_peak_mib"] - 1
         r["full_prediction_error"] = r["full_predicted_mib"] / r["full_peak_mib"] - 1
     import torch
