@@ -198,6 +198,36 @@ def predictions(args, frames: int | None = None, big: bool = True) -> dict:
     return {"measured_config": here, "vggt_1b_518x392": table}
 
 
+def plot(record: dict, path: Path) -> bool:
+    """Measured and predicted peaks per variant (aggregator and whole forward); False without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed: no plot (pip install matplotlib)")
+        return False
+    rows = {k: v for k, v in record["results"].items() if "aggregator_peak_mib" in v}
+    names = list(rows)
+    x = range(len(names))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=False)
+    for ax, scope in zip(axes, ("aggregator", "full")):
+        meas = [rows[n][f"{scope}_peak_mib"] for n in names]
+        pred = [rows[n][f"{scope}_predicted_mib"] for n in names]
+        ax.bar([i - 0.2 for i in x], meas, 0.4, label="measured")
+        ax.bar([i + 0.2 for i in x], pred, 0.4, label="planner")
+        ax.set_xticks(list(x), names, rotation=25, ha="right", fontsize=8)
+        ax.set_ylabel("peak MiB")
+        ax.set_title({"aggregator": "aggregator (blocks + taps)", "full": "whole forward (with heads)"}[scope])
+        ax.legend(fontsize=8)
+    inp = record["input"]
+    fig.suptitle(f"{inp['preset']} preset, {inp['frames']} frames of {inp['hw'][0]}x{inp['hw'][1]}, {inp['device']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return True
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="cpu")
@@ -216,8 +246,12 @@ def main(argv=None) -> int:
     ap.add_argument("--child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
     ap.add_argument("--timing", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
     ap.add_argument("--scope", choices=["aggregator", "full"], default="aggregator", help=argparse.SUPPRESS)
+    ap.add_argument("--replot", help="only redraw the plot of this JSON record")
     args = ap.parse_args(argv)
     args.hw = (args.size[0], args.size[-1])
+    if args.replot:
+        plot(json.loads(Path(args.replot).read_text()), Path(args.replot).with_suffix(".png"))
+        return 0
     if args.child:
         child(args)
         return 0
@@ -314,6 +348,7 @@ def main(argv=None) -> int:
     from litevggt.io import atomic_write_json
 
     atomic_write_json(Path(args.out), record)
+    plot(record, Path(args.out).with_suffix(".png"))
     for name, r in rows.items():
         if "time_vs_normal" not in r:
             print(f"{name:15s} {r}")
