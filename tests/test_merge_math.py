@@ -578,3 +578,75 @@ def test_anchors_first_is_constant_size_and_exact(grid, absorb):
     x = torch.randn(B, S * (T + Hp * Wp), 8, dtype=torch.float64)
     assert merge(plan, x).shape == (B, K, 8)
     assert attention_bias(plan, torch.float32, size_weighted=False) is None  # nothing to mask
+
+
+# ---------------------------------------------------------------------------------------- found by cosmic-ray
+# A sampled cosmic-ray run over merge/ (benchmarks/mutation_cosmic_ray.json) left these behaviours untested.
+def test_ga_map_infers_the_patch_size_from_grid_tokens():
+    from litevggt.merge import ga_map
+
+    images = torch.rand(1, 2, 3, 28, 42, generator=torch.Generator().manual_seed(0))
+    tokens = torch.randn(1, 2, 2, 3, 16, generator=torch.Generator().manual_seed(1))  # [B, S, Hp, Wp, C]
+    cfg = MergeConfig(var_proj_dim=0)  # 0 = every channel (a documented value)
+    inferred = ga_map(images, tokens, cfg)  # patch size 14 from 28 / 2 and 42 / 3
+    assert torch.equal(inferred, ga_map(images, tokens.flatten(2, 3), cfg, patch_size=14))
+    with pytest.raises(ValueError, match="patch_size is required"):
+        ga_map(images, tokens[:, :, :, :2], cfg)  # 28 / 2 != 42 / 2: no single square patch size
+
+
+def test_naive_protects_nothing_and_keeps_the_counted_tokens():
+    from litevggt.merge import build_plan
+
+    S, T, Hp, Wp = 3, 5, 4, 6
+    cfg = MergeConfig.naive()
+    x = torch.randn(1, S * (T + Hp * Wp), 8, generator=torch.Generator().manual_seed(2))
+    images = torch.rand(1, S, 3, 14 * Hp, 14 * Wp, generator=torch.Generator().manual_seed(3))
+    plan = build_plan(x, images, T, 14, cfg)
+    assert int(plan.partition.protected.sum()) == 0
+    assert plan.num_slots == S * T + Hp * Wp + (S - 1) * (Hp // 2) * (Wp // 2) == count_kept(S, T, (Hp, Wp), cfg)
+
+
+def test_plan_stats_equal_a_brute_force_count():
+    from litevggt.merge import build_plan
+
+    S, T, Hp, Wp = 3, 2, 4, 5
+    N, P = S * (T + Hp * Wp), T + Hp * Wp
+    x = torch.randn(2, N, 8, generator=torch.Generator().manual_seed(4))
+    images = torch.rand(2, S, 3, 14 * Hp, 14 * Wp, generator=torch.Generator().manual_seed(5))
+    plan = build_plan(x, images, T, 14, MergeConfig())
+    st = plan.stats()
+    role, assign, kept_idx = plan.partition.role.tolist(), plan.assign.tolist(), plan.kept_idx.tolist()
+    n_src = to_first = 0
+    members: dict = {}
+    for b in range(2):
+        for n in range(N):
+            dst = kept_idx[b][assign[b][n]]
+            members.setdefault((b, dst), []).append(n)
+            if role[b][n] == 0:
+                n_src += 1
+                to_first += dst // P == 0
+    n_abs = int(plan.partition.is_absorber.sum())
+    sizes = [len(v) for (b, d), v in members.items() if len(v) > 1]
+    assert st.total_tokens == N and st.num_sources == n_src and st.num_absorbers == n_abs
+    assert st.kept_tokens == tuple(len({kept_idx[b][a] for a in assign[b]}) for b in range(2))
+    assert st.kept_fraction == pytest.approx(sum(st.kept_tokens) / (2 * N))
+    assert st.mean_sources_per_absorber == pytest.approx(n_src / n_abs)
+    assert st.mean_cluster_size == pytest.approx(sum(sizes) / len(sizes)) and st.max_cluster_size == max(sizes)
+    assert st.frac_sources_to_first_frame == pytest.approx(to_first / n_src)
+
+
+def test_forward_stats_count_tokens_and_plan_time_on_a_non_square_grid():
+    import time
+
+    from litevggt import LiteVGGT, VGGTConfig
+    from litevggt.testing import randomize_weights
+
+    model = randomize_weights(LiteVGGT(VGGTConfig.tiny(enable_track=False), MergeConfig()), 0).eval()
+    images = torch.rand(1, 3, 3, 28, 70, generator=torch.Generator().manual_seed(6))
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        model(images)
+    wall = time.perf_counter() - t0
+    st = model.last_merge_stats
+    assert st.total_tokens == 3 * (model.config.patch_start_idx + 2 * 5)
+    assert 0 < st.plan_time_s < wall
