@@ -598,12 +598,23 @@ def test_naive_protects_nothing_and_keeps_the_counted_tokens():
     from litevggt.merge import build_plan
 
     S, T, Hp, Wp = 3, 5, 4, 6
-    cfg = MergeConfig.naive()
     x = torch.randn(1, S * (T + Hp * Wp), 8, generator=torch.Generator().manual_seed(2))
     images = torch.rand(1, S, 3, 14 * Hp, 14 * Wp, generator=torch.Generator().manual_seed(3))
-    plan = build_plan(x, images, T, 14, cfg)
-    assert int(plan.partition.protected.sum()) == 0
-    assert plan.num_slots == S * T + Hp * Wp + (S - 1) * (Hp // 2) * (Wp // 2) == count_kept(S, T, (Hp, Wp), cfg)
+    # the preset, and the method with the default protect_ratio (0.1), which naive ignores
+    for cfg in (MergeConfig.naive(), MergeConfig(method="naive", recompute_layers=None)):
+        plan = build_plan(x, images, T, 14, cfg)
+        assert int(plan.partition.protected.sum()) == 0
+        assert plan.num_slots == S * T + Hp * Wp + (S - 1) * (Hp // 2) * (Wp // 2) == count_kept(S, T, (Hp, Wp), cfg)
+
+
+def test_patch_refuses_an_aggregator_without_global_blocks():
+    import litevggt
+    from litevggt import VGGT, VGGTConfig
+
+    model = VGGT(VGGTConfig.tiny(enable_track=False))
+    model.aggregator.global_blocks = torch.nn.ModuleList()
+    with pytest.raises(ValueError, match="contains no module"):
+        litevggt.patch(model, MergeConfig())
 
 
 def test_plan_stats_equal_a_brute_force_count():
