@@ -27,13 +27,18 @@ import torch._dynamo
 from torch._dynamo.utils import counters
 
 from litevggt import LiteVGGT, MergeConfig
-from litevggt.bench import build_model, cpu_preset, make_images
+from litevggt.bench import build_model, make_images
+
+
+_SYNC = [lambda: None]  # replaced by torch.cuda.synchronize on CUDA
 
 
 def _time(fn, cpu: list[float] | None = None) -> float:
-    """Wall seconds of fn(); its process CPU seconds (all threads) appended to `cpu`."""
+    """Wall seconds of fn() (CUDA: synchronised); its process CPU seconds (all threads) appended to `cpu`."""
+    _SYNC[0]()
     c0, t0 = time.process_time(), time.perf_counter()
     fn()
+    _SYNC[0]()
     t = time.perf_counter() - t0
     if cpu is not None:
         cpu.append(time.process_time() - c0)
@@ -86,20 +91,28 @@ def main() -> int:
     ap.add_argument("--warm-cache", action="store_true",
                     help="use inductor's default on-disk cache (default: a fresh one, so compile times are cold)")
     ap.add_argument("--out", default="benchmarks/compile_cpu.json")
+    ap.add_argument("--device", default="cpu", help="cpu | cuda (scripts/gpu_check.sh runs it there)")
+    ap.add_argument("--preset", default="cpu", choices=["cpu", "vggt-1b"],
+                    help="cpu: the bench CPU preset at 112x112; vggt-1b: VGGT-1B at 518x392 (GPU)")
     a = ap.parse_args()
+    device = torch.device(a.device)
+    if device.type == "cuda":
+        _SYNC[0] = lambda: torch.cuda.synchronize(device)
     if not a.warm_cache:
         os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="litevggt_inductor_")
     if a.threads:
         torch.set_num_threads(a.threads)
     t_start = time.perf_counter()
     load_start = os.getloadavg()
-    cfg = cpu_preset()
-    hw = (112, 112)
-    base = build_model(cfg, a.seed, torch.device("cpu"))
+    from litevggt.bench import PRESETS
+
+    make_cfg, hw, _ = PRESETS[a.preset]
+    cfg = make_cfg()
+    base = build_model(cfg, a.seed, device)
     models = {"vggt": base.aggregator, "lite": LiteVGGT.from_vggt(base, merge=MergeConfig()).aggregator}
     results = []
     for frames in a.frames:
-        images = make_images(frames, hw, seed=a.seed)
+        images = make_images(frames, hw, seed=a.seed, device=device)
         for name, agg in models.items():
             row = {"model": name, "frames": frames, **bench_one(agg, images, a.repeats)}
             results.append(row)
@@ -111,7 +124,7 @@ def main() -> int:
         "command": " ".join(["python", *sys.argv]), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
                     "loadavg_1_5_15_start": load_start, "loadavg_1_5_15_end": os.getloadavg()},
-        "torch": torch.__version__, "backend": "inductor", "dynamic": False, "dtype": "float32", "preset": "cpu", "image_hw": hw,
+        "torch": torch.__version__, "backend": "inductor", "dynamic": False, "dtype": "float32", "preset": a.preset, "device": a.device, "image_hw": hw,
         "merge": "MergeConfig() (the paper's method)", "repeats": a.repeats, "cold_compile_cache": not a.warm_cache,
         "recompile_limit": torch._dynamo.config.recompile_limit,
         "notes": "eager_s/compiled_s: wall-time medians of interleaved runs, speedup = eager_s / compiled_s; "
