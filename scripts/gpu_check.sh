@@ -51,5 +51,7 @@ else
   echo "sequence-parallel (NCCL) check skipped: $NGPU GPU(s) here, it needs 2 or more"
 fi
 # torch.compile (issue 11): eager vs inductor aggregator forward, VGGT and LiteVGGT, on the GPU (float32).
-want compile && timeout 300 python scripts/bench_compile.py --device cuda --preset vggt-1b --frames 32 100 --repeats 3 \
-  --out "$OUT/compile_cuda.json" 2>&1 | tee "$OUT/compile.log" || echo "compile check stopped (timeout or error)"
+if want compile; then
+  timeout 300 python scripts/bench_compile.py --device cuda --preset vggt-1b --frames 32 100 --repeats 3 \
+    --out "$OUT/compile_cuda.json" 2>&1 | tee "$OUT/compile.log" || echo "compile check stopped (timeout or error)"
+fi
