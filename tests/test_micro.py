@@ -71,7 +71,7 @@ def results():
 def test_micro_beats_the_constant_depth_baseline_by_a_wide_margin(results):
     for seed, r in results.items():
         absrel, const, rot = r["micro"]
-        # measured (benchmarks/accuracy_micro.json, S=8, 3 held-out scenes): micro 0.076 +- 0.014 against a
+        # measured (benchmarks/accuracy_micro.json, S=8, 3 held-out scenes): micro 0.066 +- 0.014 against a
         # constant depth 0.422 +- 0.082; half the constant's error is ~10 spreads above the model's
         assert absrel < 0.5 * const, (seed, absrel, const)
 
@@ -79,6 +79,6 @@ def test_micro_beats_the_constant_depth_baseline_by_a_wide_margin(results):
 def test_finetuned_lite_with_merging_is_no_worse_than_micro_with_merging(results):
     for seed, r in results.items():
         merged, tuned = r["micro_merged"][0], r["lite_tuned"][0]
-        # measured (S=8): micro merged 0.076 +- 0.014, micro-lite merged 0.080 +- 0.012 (S=16: 0.073 vs 0.070);
+        # measured (S=8): micro merged 0.066 +- 0.014, micro-lite merged 0.070 +- 0.015 (S=16: 0.063 vs 0.059);
         # the margin (10% + 0.005, about one scene-to-scene spread) allows that noise and no more
         assert tuned <= merged * 1.10 + 0.005, (seed, merged, tuned)
