@@ -12,6 +12,7 @@ from litevggt.costs import MachineRates, forward_cost
 from litevggt.merge.plan import count_kept
 
 
+@pytest.mark.slow  # a benchmark run
 def test_bench_tiny_writes_json_with_every_variant(tmp_path):
     out = tmp_path / "b.json"
     rec = run_bench("tiny", frames=(3,), repeats=1, warmup=0, memory=True, plot=False, out=out)

@@ -22,6 +22,8 @@ from litevggt import MergeConfig, VGGTConfig
 from litevggt.distributed import frame_range, run_local, shard, shard_counts
 from litevggt.testing import randomize_weights
 
+pytestmark = pytest.mark.slow  # multi-process (CI runs them; `pytest -m "not slow"` skips them)
+
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 TOL = 1e-5
 

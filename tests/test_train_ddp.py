@@ -12,7 +12,8 @@ from safetensors.torch import load_file
 
 from litevggt.train import DataConfig, OptimConfig, SourceConfig, TrainConfig, Trainer, run_local_group
 
-pytestmark = pytest.mark.skipif(not dist.is_available() or not dist.is_gloo_available(), reason="needs gloo")
+pytestmark = [pytest.mark.skipif(not dist.is_available() or not dist.is_gloo_available(), reason="needs gloo"),
+              pytest.mark.slow]  # multi-process
 
 
 def config(images_per_batch: int) -> TrainConfig:
