@@ -121,30 +121,22 @@ class BAOptions:
     ncc_radius: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("query_frames", "keypoints_per_frame", "max_iterations", "min_tracks", "lk_window"):
+        from .validation import check_int, is_finite_real, require
+
+        for name, low in (("query_frames", 1), ("keypoints_per_frame", 1), ("max_iterations", 1), ("min_tracks", 1),
+                          ("lk_window", 1), ("ncc_radius", 1), ("min_track_length", 2)):
+            check_int(getattr(self, name), name, low=low)
+        for name, choices in (("detector", DETECTORS), ("tracker", TRACKERS), ("loss", LOSSES)):
+            require(getattr(self, name) in choices, f"{name} must be one of {choices}; got {getattr(self, name)!r}")
+        ranges = (("vis_threshold", lambda v: 0 <= v <= 1, "lie in [0, 1]"),
+                  ("conf_threshold", lambda v: 0 <= v <= 1, "lie in [0, 1]"),
+                  ("min_ncc", lambda v: -1 <= v <= 1, "lie in [-1, 1]"),
+                  ("min_tri_angle_deg", lambda v: 0 <= v < 90, "lie in [0, 90)"),
+                  ("max_reproj_error", lambda v: v > 0, "be > 0"), ("loss_scale", lambda v: v > 0, "be > 0"),
+                  ("lk_fb_threshold", lambda v: v > 0, "be > 0"))
+        for name, ok, text in ranges:
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1; got {v!r}")
-        if not isinstance(self.min_track_length, int) or self.min_track_length < 2:
-            raise ValueError(f"min_track_length must be an integer >= 2; got {self.min_track_length!r}")
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector must be one of {DETECTORS}; got {self.detector!r}")
-        if self.tracker not in TRACKERS:
-            raise ValueError(f"tracker must be one of {TRACKERS}; got {self.tracker!r}")
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}; got {self.loss!r}")
-        for name in ("vis_threshold", "conf_threshold"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1]; got {getattr(self, name)!r}")
-        for name in ("max_reproj_error", "loss_scale", "lk_fb_threshold"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0; got {getattr(self, name)!r}")
-        if not -1.0 <= self.min_ncc <= 1.0:
-            raise ValueError(f"min_ncc must lie in [-1, 1]; got {self.min_ncc!r}")
-        if not isinstance(self.ncc_radius, int) or self.ncc_radius < 1:
-            raise ValueError(f"ncc_radius must be an integer >= 1; got {self.ncc_radius!r}")
-        if not 0.0 <= self.min_tri_angle_deg < 90.0:
-            raise ValueError(f"min_tri_angle_deg must lie in [0, 90); got {self.min_tri_angle_deg!r}")
+            require(is_finite_real(v) and ok(v), f"{name} must {text}; got {v!r}")
 
 
 @dataclass

@@ -14,8 +14,8 @@ from torch import Tensor
 
 from .config import VGGTConfig
 from .merge import MergeConfig
-from .merge.patch import (_CTX_ATTR, _LAYER_ATTR, _MERGE_ATTR, _SUBCLASSES, MergingAggregatorMixin,
-                          MergingBlockMixin, _merging_class, patch, set_merge_config)
+from .merge.patch import (_LAYER_ATTR, _MERGE_ATTR, _SUBCLASSES, MergingAggregatorMixin,
+                          MergingBlockMixin, _merging_class, forward_plans, patch, set_merge_config)
 from .merge.plan import ForwardStats
 from .models.aggregator import Aggregator
 from .models.vggt import VGGT
@@ -48,7 +48,7 @@ class LiteAggregator(MergingAggregatorMixin, Aggregator):
         """:meth:`Aggregator.embed`, which also hands the patch-embed tokens to this forward's plans
         (official-compatible plans build their GA map from them; the others ignore them)."""
         tokens, pos, grid = super().embed(images)
-        ctx = getattr(self.global_blocks[0], _CTX_ATTR, None) if len(self.global_blocks) else None
+        ctx = forward_plans(self)
         if ctx is not None:
             ctx.offer_patch_tokens(tokens[:, self.patch_start_idx:])  # [B*S, h*w, C]
         return tokens, pos, grid

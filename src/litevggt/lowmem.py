@@ -137,6 +137,7 @@ def aggregator_forward(agg: nn.Module, images: Tensor, keep_all_layers: bool | N
         raise RuntimeError("low-memory mode is for inference only: run the model under torch.inference_mode() "
                            "(or torch.no_grad()), or call model.disable_low_memory() to train")
     from .layers import patch_positions
+    from .models.aggregator import block_schedule, kept_layers
 
     cfg = agg.cfg
     B, S, _, H, W = images.shape
@@ -145,8 +146,7 @@ def aggregator_forward(agg: nn.Module, images: Tensor, keep_all_layers: bool | N
     T = agg.patch_start_idx
     P, C = T + h * w, cfg.embed_dim
     N = S * P
-    keep_all = cfg.keep_all_layers if keep_all_layers is None else keep_all_layers
-    kept = set(range(cfg.depth)) if keep_all else set(cfg.kept_layers)
+    kept = kept_layers(cfg, keep_all_layers)
 
     # Patch embedding in frame chunks, written into the residual stream x [B, S, P, C].
     x: Tensor | None = None
@@ -165,27 +165,20 @@ def aggregator_forward(agg: nn.Module, images: Tensor, keep_all_layers: bool | N
         x[:, s0:s1] = tok
         del tok
     assert x is not None and store is not None
-    from .merge.patch import _CTX_ATTR
+    from .merge.patch import forward_plans
 
-    ctx = getattr(agg.global_blocks[0], _CTX_ATTR, None) if len(agg.global_blocks) else None
+    ctx = forward_plans(agg)
     if ctx is not None and ctx.cfg.spec.official_compatible:  # the official GA map reads the patch-embed tokens
         ctx.offer_patch_tokens(x[:, :, T:].clone())  # a copy: the blocks update x in place
     pos = patch_positions(S, (h, w), T, device) if agg.rope is not None else None  # [S, P, 2]
     pos_global = None if pos is None else pos.reshape(1, N, 2).expand(B, N, 2)
 
-    frame_idx = global_idx = 0
-    for group in range(cfg.depth // cfg.aa_block_size):
-        base = group * cfg.aa_block_size  # layer index of the group's first pair
-        for kind in cfg.aa_order:
-            for i in range(cfg.aa_block_size):
-                if kind == "frame":
-                    _frame_block(agg.frame_blocks[frame_idx], x, pos, lm)
-                    frame_idx += 1
-                    store.write(base + i, 0, x)
-                else:
-                    _global_block(agg.global_blocks[global_idx], x, pos_global, lm, global_idx)
-                    global_idx += 1
-                    store.write(base + i, 1, x)
+    for kind, layer in block_schedule(cfg):
+        if kind == "frame":
+            _frame_block(agg.frame_blocks[layer], x, pos, lm)
+        else:
+            _global_block(agg.global_blocks[layer], x, pos_global, lm, layer)
+        store.write(layer, int(kind == "global"), x)
     outputs: list[Tensor | None] = [store.taps.get(i) for i in range(cfg.depth)]
     return outputs, agg.patch_start_idx
 
@@ -208,19 +201,18 @@ def _qkv(attn: nn.Module, y: Tensor, pos: Tensor | None) -> tuple[Tensor, Tensor
 
 def _global_block(block: nn.Module, x4: Tensor, pos: Tensor | None, lm: LowMemoryConfig, layer: int) -> None:
     """One global block over x [B, S, P, C] (as [B, N, C]: a view even when x is a tap's half), in place."""
-    from .merge.patch import _CTX_ATTR, _plan_for
+    from .merge.patch import forward_plans, plan_for
 
     B, S, P, C = x4.shape
     N = S * P
     x = x4.view(B, N, C)
-    ctx = getattr(block, _CTX_ATTR, None)
+    ctx = forward_plans(block)
     attn = block.attn
     h = attn.num_heads
     tc = lm.token_chunk
     if ctx is not None and ctx.cfg.merges_at(layer):
-        fresh = ctx.current is None or ctx.cfg.recompute_at(layer)
-        metric = _normed(block, x, tc) if fresh else None  # only plan layers read the metric
-        plan = _plan_for(ctx, layer, metric)
+        metric = _normed(block, x, tc) if ctx.needs_metric(layer) else None  # only plan layers read it
+        plan = plan_for(ctx, layer, metric)
         del metric
         _merged_attention_chunked(block, x, pos, plan, ctx.cfg, lm)
     else:
@@ -264,7 +256,7 @@ def _merged_attention_chunked(block: nn.Module, x: Tensor, pos: Tensor | None, p
     queries; each token then reads its slot's row (unmerge).
     """
     from .merge import plan as plan_mod
-    from .merge.attention import _attention_with_bias_channel
+    from .merge.attention import attend_slots
 
     B, N, C = x.shape
     attn = block.attn
@@ -280,7 +272,7 @@ def _merged_attention_chunked(block: nn.Module, x: Tensor, pos: Tensor | None, p
         parts = _qkv(attn, block.norm1(x[:, a:b]), None if pos is None else pos[:, a:b])  # 3 x [B, h, c, d]
         if not sums:
             dtype = parts[0].dtype
-            acc = plan_mod._acc_dtype(dtype)
+            acc = plan_mod.accumulation_dtype(dtype)
             sums = [torch.zeros(B * K, C, dtype=acc, device=x.device) for _ in range(3)]
         idx = flat_assign[:, a:b].reshape(-1)  # [B*c]
         rows = [t.transpose(1, 2).reshape(B * (b - a), C).to(sums[0].dtype) for t in parts]  # 3 x [B*c, C]
@@ -302,18 +294,9 @@ def _merged_attention_chunked(block: nn.Module, x: Tensor, pos: Tensor | None, p
     qm, km, vm = merged
     del merged
     bias = plan_mod.attention_bias(plan, torch.float32, size_weighted=cfg.size_weighted)  # [B, 1, 1, K] or None
-    mode = cfg.size_weighted_mode
-    if mode == "auto":
-        mode = "channel" if km.device.type == "cuda" else "mask"
     out = qm.transpose(1, 2).reshape(B, K, C)  # aliases qm's storage: each query chunk overwrites itself
     for a, b in _chunks(K, lm.queries):
-        q = qm[:, :, a:b]
-        if bias is None:
-            o = F.scaled_dot_product_attention(q, km, vm)  # [B, h, c, d]
-        elif mode == "mask":
-            o = F.scaled_dot_product_attention(q, km, vm, attn_mask=bias.to(q.dtype))
-        else:
-            o = _attention_with_bias_channel(q, km, vm, bias.view(B, 1, K))
+        o = attend_slots(qm[:, :, a:b], km, vm, bias, cfg.size_weighted_mode)  # [B, h, c, d]
         out[:, a:b] = attn.proj(o.transpose(1, 2).reshape(B, b - a, C))
     del km, vm
     flat_out = out.view(B * K, C)

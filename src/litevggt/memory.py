@@ -35,6 +35,7 @@ from .config import VGGTConfig
 from .lowmem import LowMemoryConfig
 from .merge import MergeConfig
 from .merge.plan import count_kept
+from .validation import check_int
 
 GIB = 2 ** 30
 
@@ -82,8 +83,9 @@ class MemoryEstimate:
                 "inputs": dict(self.inputs)}
 
     def describe(self) -> str:
-        parts = ", ".join(f"{k} {v / GIB:.2f}" for k, v in self.parts.items() if v)
-        return f"predicted peak {self.peak_gib:.2f} GiB at the {self.phase} ({parts} GiB)"
+        unit, scale = ("GiB", GIB) if self.peak_bytes >= GIB else ("MiB", 2 ** 20)
+        parts = ", ".join(f"{k} {v / scale:.2f}" for k, v in self.parts.items() if v)
+        return f"predicted peak {self.peak_bytes / scale:.2f} {unit} at the {self.phase} ({parts} {unit})"
 
 
 _PARAMS: dict[VGGTConfig, tuple[int, int]] = {}
@@ -131,8 +133,7 @@ def estimate(cfg: VGGTConfig, frames: int, height: int, width: int, merge: Merge
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {sorted(PRECISIONS)}; got {precision!r}")
     for name, v in (("frames", frames), ("height", height), ("width", width), ("batch", batch)):
-        if not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be a positive int; got {v!r}")
+        check_int(v, name)
     wb, s, a, n, cached = PRECISIONS[precision]
     p = cfg.patch_size
     h, w = height // p, width // p

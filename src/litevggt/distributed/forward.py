@@ -24,7 +24,6 @@ Not covered: the track head (``query_points``), official-compatible plans
 
 from __future__ import annotations
 
-import math
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..merge.config import MergeConfig
+from ..models.aggregator import block_schedule, kept_layers
 from ..merge.ga import ga_map
 from ..merge.plan import Partition, build_partition
 from .comm import Comm, CommLog
@@ -204,34 +204,27 @@ class ShardedVGGT:
         h, w = H // agg.patch_size, W // agg.patch_size
         tokens = agg.embed_frames(images, shard.start)  # [B, Sr, P, C]
         P, C = tokens.shape[2], tokens.shape[3]
-        keep_all = cfg.keep_all_layers if keep_all_layers is None else keep_all_layers
-        kept = set(range(cfg.depth)) if keep_all else set(cfg.kept_layers)
+        kept = kept_layers(cfg, keep_all_layers)
         pos = patch_positions(B * Sr, (h, w), T, images.device) if agg.rope is not None else None  # [B*Sr, P, 2]
         pos_global = None if pos is None else pos.reshape(B, Sr * P, 2)
         plans = _ShardPlans(merge, images, agg.patch_size, T, shard, comm, stats) if merge is not None else None
-        outputs: list[Tensor | None] = []
-        frame_idx = global_idx = 0
+        outputs: list[Tensor | None] = [None] * cfg.depth
+        halves: dict[int, list[Tensor]] = {}  # layer -> its frame and global outputs, until both exist
         x = tokens
-        for _ in range(cfg.depth // cfg.aa_block_size):
-            frame_out: list[Tensor] = []
-            global_out: list[Tensor] = []
-            for kind in cfg.aa_order:
-                for _ in range(cfg.aa_block_size):
-                    if kind == "frame":
-                        x = agg.frame_blocks[frame_idx](x.reshape(B * Sr, P, C), pos)  # [B*Sr, P, C]
-                        frame_out.append(x)
-                        frame_idx += 1
-                    else:
-                        t0 = time.perf_counter()
-                        x = self._global_block(agg.global_blocks[global_idx], x.reshape(B, Sr * P, C), pos_global,
-                                               global_idx, shard, plans, comm)  # [B, Sr*P, C]
-                        stats.layer_time_s[global_idx] = time.perf_counter() - t0
-                        global_out.append(x)
-                        global_idx += 1
-            for f, g in zip(frame_out, global_out):
-                layer = len(outputs)
-                outputs.append(torch.cat([f.reshape(B, Sr, P, C), g.reshape(B, Sr, P, C)], dim=-1)
-                               if layer in kept else None)
+        for kind, layer in block_schedule(cfg):
+            if kind == "frame":
+                x = agg.frame_blocks[layer](x.reshape(B * Sr, P, C), pos)  # [B*Sr, P, C]
+            else:
+                t0 = time.perf_counter()
+                x = self._global_block(agg.global_blocks[layer], x.reshape(B, Sr * P, C), pos_global,
+                                       layer, shard, plans, comm)  # [B, Sr*P, C]
+                stats.layer_time_s[layer] = time.perf_counter() - t0
+            halves.setdefault(layer, [None, None])[kind == "global"] = x
+            f, g = halves[layer]
+            if f is not None and g is not None:
+                del halves[layer]
+                if layer in kept:
+                    outputs[layer] = torch.cat([f.reshape(B, Sr, P, C), g.reshape(B, Sr, P, C)], dim=-1)
         return outputs, agg.patch_start_idx
 
     def _global_block(self, block: nn.Module, x: Tensor, pos: Tensor | None, layer: int, shard: FrameShard,
@@ -348,16 +341,16 @@ def _sharded_attention(attn: nn.Module, y: Tensor, pos: Tensor | None, shard: Fr
 def _merged_attention(attn: nn.Module, y: Tensor, pos: Tensor | None, plan: ShardPlan, cfg: MergeConfig, comm: Comm,
                       layer: int) -> Tensor:
     """:func:`litevggt.merge.merged_attention` over a sharded plan: y [B, Nr, C] -> [B, Nr, C] (unmerged)."""
-    from ..merge.attention import _attention_with_bias_channel
-    from ..merge.plan import _acc_dtype
+    from ..merge.attention import attend_slots
+    from ..merge.plan import accumulation_dtype
 
     B, Nr, C = y.shape
     h = attn.num_heads
     d = C // h
     q, k, v = _qkv_tokens(attn, y, pos)  # [B, Nr, h, d]
     dtype = q.dtype
-    acc = _acc_dtype(dtype)
-    K_me, K_sp = plan.own_slots, sum(plan.slot_counts)
+    acc = accumulation_dtype(dtype)
+    K_me = plan.own_slots  # this rank's slots; K_sp = sum(plan.slot_counts) in all
     rows = torch.cat([t.reshape(B * Nr, C) for t in (q, k, v)], dim=1).to(acc)  # [B*Nr, 3C]
     buf = torch.zeros(B * K_me + plan.num_remote, 3 * C, dtype=acc, device=y.device)
     buf.index_add_(0, plan.row_of_token, rows)  # own slots, then the remote slots this rank's sources chose
@@ -370,16 +363,7 @@ def _merged_attention(attn: nn.Module, y: Tensor, pos: Tensor | None, plan: Shar
     kv = own[:, :, 1:].permute(1, 0, 2, 3, 4)  # [K_me, B, 2, h, d]
     kv = comm.gather_rows(kv, plan.slot_counts, layer, "merged_kv")  # [K_sp, B, 2, h, d]
     km, vm = (kv[:, :, i].permute(1, 2, 0, 3).contiguous() for i in (0, 1))  # [B, h, K_sp, d]
-    bias = plan.bias
-    mode = cfg.size_weighted_mode
-    if mode == "auto":
-        mode = "channel" if y.device.type == "cuda" else "mask"
-    if bias is None:
-        o = F.scaled_dot_product_attention(qm, km, vm)  # [B, h, K_me, d]
-    elif mode == "mask":
-        o = F.scaled_dot_product_attention(qm, km, vm, attn_mask=bias.to(qm.dtype))
-    else:
-        o = _attention_with_bias_channel(qm, km, vm, bias.view(B, 1, K_sp))
+    o = attend_slots(qm, km, vm, plan.bias, cfg.size_weighted_mode)  # [B, h, K_me, d]
     out = attn.proj(o.transpose(1, 2).reshape(B, K_me, C)).reshape(B * K_me, C)  # [B*K_me, C]
     back = comm.exchange_rows(out.index_select(0, plan.recv_rows), plan.recv_counts, plan.send_counts, layer,
                               "merged_out")  # [n_remote, C]

@@ -20,6 +20,7 @@ from .plan import (
     Partition,
     PlanStats,
     TokenRole,
+    accumulation_dtype,
     attention_bias,
     build_partition,
     build_plan,
@@ -29,11 +30,11 @@ from .plan import (
     merge,
     unmerge,
 )
-from .attention import merged_attention
+from .attention import attend_slots, merged_attention
 
 __all__ = [
     "MATCH_SCORE_BUDGET", "METHODS", "MergeConfig", "MethodSpec", "MergePlan", "PlanStats", "Partition", "TokenRole",
-    "ForwardPlans", "ForwardStats", "attention_bias", "build_partition", "build_plan", "count_kept", "ga_map",
+    "ForwardPlans", "ForwardStats", "accumulation_dtype", "attend_slots", "attention_bias", "build_partition", "build_plan", "count_kept", "ga_map",
     "gradient_map", "make_projection", "match", "match_chunk_size", "merge", "merged_attention",
     "normalize_per_frame", "unmerge", "variance_map",
 ]

@@ -44,18 +44,34 @@ def merged_attention(attn: nn.Module, x: Tensor, pos: Tensor | None, plan: Any, 
     else:  # a foreign RoPE module: use the head-major layout it expects
         q, k, v = Attention.qkv_heads(attn, x, pos)  # each [B, h, N, d]
         qm, km, vm = (plan_mod.merge(plan, t.transpose(1, 2)).transpose(1, 2) for t in (q, k, v))
-    K = qm.shape[2]
     bias = plan_mod.attention_bias(plan, torch.float32, size_weighted=size_weighted)  # [B, 1, 1, K] or None
-    if mode == "auto":
-        mode = "channel" if x.device.type == "cuda" else "mask"
-    if bias is None:
-        out = F.scaled_dot_product_attention(qm, km, vm)  # [B, h, K, d]
-    elif mode == "mask":
-        out = F.scaled_dot_product_attention(qm, km, vm, attn_mask=bias.to(qm.dtype))  # [B, h, K, d]
-    else:  # the bias as one extra head channel: q.k + 1 * b*sqrt(d), scaled by 1/sqrt(d)
-        out = _attention_with_bias_channel(qm, km, vm, bias.view(B, 1, K))
-    out = attn.proj(out.transpose(1, 2).reshape(B, K, C))  # [B, K, C]
+    out = attend_slots(qm, km, vm, bias, mode)  # [B, h, K, d]
+    out = attn.proj(out.transpose(1, 2).reshape(B, -1, C))  # [B, K, C]
     return plan_mod.unmerge(plan, out)  # [B, N, C]
+
+
+def attend_slots(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None, mode: str = "auto") -> Tensor:
+    """Attention of (a chunk of) merged queries over the K merged keys, with the plan's key bias.
+
+    The one place the bias mode is applied (the merged layer, the low-memory and the sharded forwards).
+
+    Args:
+        q: [B, h, Kq, d] (all K slots or a chunk of them); k, v: [B, h, K, d].
+        bias: [B, 1, 1, K] from :func:`litevggt.merge.plan.attention_bias`, or None (no bias: plain SDPA).
+        mode: ``"mask"`` (SDPA ``attn_mask``), ``"channel"`` (the bias as an extra head channel, which
+            keeps mask-free flash kernels usable) or ``"auto"`` (channel on CUDA, mask elsewhere).
+
+    Returns:
+        [B, h, Kq, d].
+    """
+    if bias is None:
+        return F.scaled_dot_product_attention(q, k, v)
+    if mode == "auto":
+        mode = "channel" if k.device.type == "cuda" else "mask"
+    if mode == "mask":
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype))
+    # the bias as one extra head channel: q.k + 1 * b*sqrt(d), scaled by 1/sqrt(d)
+    return _attention_with_bias_channel(q, k, v, bias.view(bias.shape[0], 1, -1))
 
 
 def _attention_with_bias_channel(q: Tensor, k: Tensor, v: Tensor, bias: Tensor) -> Tensor:

@@ -45,8 +45,17 @@ def _recompute_context(block: nn.Module, x: Tensor) -> "ForwardPlans | None":
     return None if table is None else table.get(x)
 
 
+def forward_plans(module: nn.Module) -> "ForwardPlans | None":
+    """The :class:`ForwardPlans` a merged aggregator handed to this global block for the current forward
+    (or, given the aggregator, to its first global block); None outside a merged forward."""
+    blocks = getattr(module, "global_blocks", None)
+    if blocks is not None:
+        module = blocks[0] if len(blocks) else None
+    return None if module is None else getattr(module, _CTX_ATTR, None)
+
+
 @torch.compiler.disable
-def _plan_for(ctx: ForwardPlans, layer: int, metric: Tensor):
+def plan_for(ctx: ForwardPlans, layer: int, metric: Tensor):
     """Plan building stays out of compiled graphs (host-side bookkeeping, timers, data-dependent sizes):
     under ``torch.compile`` the block's graph sees a finished plan."""
     return ctx.plan_for(layer, metric)
@@ -77,7 +86,7 @@ class MergingBlockMixin:
         if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
             return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
         y = self.norm1(x)  # [B, N, C]
-        plan = _plan_for(ctx, layer, y)
+        plan = plan_for(ctx, layer, y)
         x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
         return x + self.ls2(self.mlp(self.norm2(x)))
 

@@ -505,7 +505,8 @@ def match(partition: Partition, metric: torch.Tensor, cfg: MergeConfig,
 
 
 # ---------------------------------------------------------------------------------- merge / unmerge
-def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype slot sums are accumulated in: at least float32 (half-precision tokens are summed in float32)."""
     if not dtype.is_floating_point:
         raise TypeError(f"merge needs floating-point tokens; got {dtype}")
     return torch.promote_types(dtype, torch.float32)
@@ -529,7 +530,7 @@ def merge(plan: MergePlan, x: torch.Tensor) -> torch.Tensor:
     if x.dim() < 2 or x.shape[:2] != (B, N):
         raise ValueError(f"x must be [B={B}, N={N}, ...]; got {tuple(x.shape)}")
     feat = x.shape[2:]
-    acc = _acc_dtype(x.dtype)
+    acc = accumulation_dtype(x.dtype)
     flat = x.reshape(B * N, -1).to(acc)  # [B*N, F]
     out = torch.zeros(B * K, flat.shape[1], dtype=acc, device=x.device)  # [B*K, F]
     out = out.index_add(0, plan.flat_assign, flat)  # [B*K, F]
@@ -686,19 +687,24 @@ class ForwardPlans:
                              f"[B={self.B}, S*P={self.S}*{P}, C] with P = {self.num_special} + "
                              f"{self.grid[0]}*{self.grid[1]}")
 
-    def plan_for(self, layer: int, metric: torch.Tensor) -> MergePlan | None:
+    def needs_metric(self, layer: int) -> bool:
+        """Whether :meth:`plan_for` builds a new plan at `layer` (the only case that reads the metric)."""
+        return (self.cfg.merges_at(layer) and layer not in self.stats.tokens_per_layer
+                and (self.current is None or self.cfg.recompute_at(layer)))
+
+    def plan_for(self, layer: int, metric: torch.Tensor | None) -> MergePlan | None:
         """The plan for global layer `layer` (built, reused or recalled), or None if it does not merge.
 
         Args:
             metric: [B, N, C] the block's normalised input; the GA variance map and the cosine
-                matching read it.
+                matching read it. Only layers where :meth:`needs_metric` is True read it (None elsewhere is fine).
         """
         cfg = self.cfg
         if not cfg.merges_at(layer):
             return None
         if layer in self.stats.tokens_per_layer:  # recomputation in backward: the same plan
             return self._recall(layer)
-        if self.current is None or cfg.recompute_at(layer):
+        if self.needs_metric(layer):
             self._check_metric(metric)
             with torch.no_grad():
                 self.current = self._build(metric)

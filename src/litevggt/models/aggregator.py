@@ -20,6 +20,22 @@ def expand_special(token: Tensor, B: int, S: int) -> Tensor:
     return torch.cat([first, others], dim=1).flatten(0, 1)  # [B*S, X, C]
 
 
+def block_schedule(cfg: VGGTConfig):
+    """The blocks of a forward in order: ``(kind, layer)`` with kind ``"frame"`` or ``"global"``; layer ``l``
+    is frame block ``l`` and global block ``l`` (``cfg.aa_order`` within groups of ``cfg.aa_block_size``)."""
+    for group in range(cfg.depth // cfg.aa_block_size):
+        for kind in cfg.aa_order:
+            for i in range(cfg.aa_block_size):
+                yield kind, group * cfg.aa_block_size + i
+
+
+def kept_layers(cfg: VGGTConfig, keep_all_layers: bool | None = None) -> set[int]:
+    """Layers whose outputs (frame | global) a forward returns: ``cfg.kept_layers``, or all of them with
+    ``keep_all_layers`` (None: ``cfg.keep_all_layers``)."""
+    keep_all = cfg.keep_all_layers if keep_all_layers is None else keep_all_layers
+    return set(range(cfg.depth)) if keep_all else set(cfg.kept_layers)
+
+
 class Aggregator(nn.Module):
     """VGGT's trunk.
 
@@ -110,29 +126,19 @@ class Aggregator(nn.Module):
         B, S, _, H, W = images.shape
         tokens, pos, _ = self.embed(images)
         P, C = tokens.shape[1], tokens.shape[2]
-        keep_all = cfg.keep_all_layers if keep_all_layers is None else keep_all_layers
-        kept = set(range(cfg.depth)) if keep_all else set(cfg.kept_layers)
+        kept = kept_layers(cfg, keep_all_layers)
         pos_global = None if pos is None else pos.reshape(B, S * P, 2)
-        outputs: list[Tensor | None] = []
-        frame_idx = global_idx = 0
-        for _ in range(cfg.depth // cfg.aa_block_size):
-            frame_out: list[Tensor] = []
-            global_out: list[Tensor] = []
-            for kind in cfg.aa_order:
-                for _ in range(cfg.aa_block_size):
-                    if kind == "frame":
-                        tokens = self._run(self.frame_blocks[frame_idx], tokens.reshape(B * S, P, C), pos)  # [B*S, P, C]
-                        frame_out.append(tokens)
-                        frame_idx += 1
-                    else:
-                        tokens = self._run(self.global_blocks[global_idx], tokens.reshape(B, S * P, C),
-                                           pos_global)  # [B, S*P, C]
-                        global_out.append(tokens)
-                        global_idx += 1
-            for f, g in zip(frame_out, global_out):
-                layer = len(outputs)
+        outputs: list[Tensor | None] = [None] * cfg.depth
+        halves: dict[int, list[Tensor]] = {}  # layer -> its frame and global outputs, until both exist
+        for kind, layer in block_schedule(cfg):
+            if kind == "frame":
+                tokens = self._run(self.frame_blocks[layer], tokens.reshape(B * S, P, C), pos)  # [B*S, P, C]
+            else:
+                tokens = self._run(self.global_blocks[layer], tokens.reshape(B, S * P, C), pos_global)  # [B, S*P, C]
+            halves.setdefault(layer, [None, None])[kind == "global"] = tokens
+            f, g = halves[layer]
+            if f is not None and g is not None:
+                del halves[layer]
                 if layer in kept:
-                    outputs.append(torch.cat([f.reshape(B, S, P, C), g.reshape(B, S, P, C)], dim=-1))
-                else:
-                    outputs.append(None)
+                    outputs[layer] = torch.cat([f.reshape(B, S, P, C), g.reshape(B, S, P, C)], dim=-1)
         return outputs, self.patch_start_idx
