@@ -239,7 +239,7 @@ def drop_disabled_heads(model: nn.Module, sd: Mapping[str, Tensor]) -> tuple[dic
                      f"shapes: {_sample(mismatched, 4)}" if mismatched else ""]
             raise CheckpointError(f"checkpoint's {h} (disabled in this model, so its keys would be dropped) does not "
                                   f"match the architecture: {'; '.join(p for p in parts if p)}. Pass the matching "
-                                  "VGGTConfig.")
+                                  "VGGTConfig (--config on the command line).")
     dropped = {h: len(ks) for h, ks in present.items()}
     out = {k: v for k, v in sd.items() if k.split(".", 1)[0] not in present}
     for h, n in dropped.items():
@@ -301,7 +301,7 @@ def check_compatible(model: nn.Module, sd: Mapping[str, Tensor], strict: bool = 
             "of another model, or of a VGGT with another VGGTConfig?")
     if mismatched:
         raise CheckpointError(f"checkpoint shapes do not match the model for {len(mismatched)} keys: "
-                              f"{_sample(mismatched, 6)}. Pass the matching VGGTConfig.")
+                              f"{_sample(mismatched, 6)}. Pass the matching VGGTConfig (--config on the command line).")
     for k in own:
         if k in sd and not sd[k].is_floating_point() and own[k].is_floating_point():
             raise CheckpointError(f"checkpoint entry {k!r} has dtype {sd[k].dtype}; expected a floating-point tensor")
@@ -312,7 +312,7 @@ def check_compatible(model: nn.Module, sd: Mapping[str, Tensor], strict: bool = 
         if unexpected:
             parts.append(f"unexpected keys ({len(unexpected)}): {_sample(unexpected)}")
         raise CheckpointError("checkpoint does not match the model: " + "; ".join(parts) +
-                              ". Pass strict=False to load anyway (the keys are then logged).")
+                              ". From Python, pass strict=False to load anyway (the keys are then logged).")
     return missing, unexpected
 
 
