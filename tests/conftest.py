@@ -62,3 +62,67 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+# ---------------------------------------------------------------------------------------- devices (issue 22)
+def _mps_available() -> bool:
+    mps = getattr(torch.backends, "mps", None)
+    return mps is not None and mps.is_available()
+
+
+# CPU always; CUDA and MPS where this torch sees them, else SKIPPED with the reason (pytest -rs lists it).
+DEVICES = (
+    pytest.param("cpu", id="cpu"),
+    pytest.param("cuda", id="cuda", marks=pytest.mark.skipif(
+        not torch.cuda.is_available(), reason="needs a CUDA GPU (torch.cuda.is_available() is False)")),
+    pytest.param("mps", id="mps", marks=pytest.mark.skipif(
+        not _mps_available(), reason="needs Apple MPS (torch.backends.mps.is_available() is False)")),
+)
+
+
+class strict_fp32:
+    """TF32 off for CUDA matmuls and cuDNN convolutions inside the block, restored after.
+
+    PyTorch's defaults keep cuDNN's TF32 on (10-bit mantissa, ~1e-3 relative error per conv), so a float32
+    comparison on CUDA without this checks TF32, not float32. A no-op where there is no CUDA.
+    """
+
+    def __enter__(self):
+        self._old = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+        return self
+
+    def __exit__(self, *exc):
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = self._old
+        return False
+
+
+@pytest.fixture(params=DEVICES)
+def device(request) -> torch.device:
+    """The device a device-independent claim is checked on (``pytest -m device`` selects these tests).
+
+    Float32 means float32: TF32 is off on CUDA for the test (restored after); tests of reduced precision
+    ask for it explicitly (autocast) and state their own tolerance.
+    """
+    with strict_fp32():
+        yield torch.device(request.param)
+
+
+def to_device(obj, device):
+    """Tensors in (nested) dicts / lists / tuples moved to ``device``; anything else as it is."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_device(v, device) for v in obj)
+    return obj
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects
+def pytest_collection_modifyitems(config, items):
+    """Every test that takes the ``device`` fixture carries the ``device`` marker (``pytest -m device``)."""
+    for item in items:
+        if "device" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.device)
