@@ -3,10 +3,14 @@
 The heads are fed the stored aggregator outputs and images of each case; their outputs must match
 the stored model outputs. Tolerance: ``rtol = atol = 1e-5`` (float32, CPU), the README's
 recommendation (15x the observed 1-vs-4-thread noise); in practice the match is bit-exact.
+On CUDA / MPS (float32, TF32 off): ``rtol = atol = 1e-3``, the tolerance of tests/test_parity.py and
+its reasoning (GPU kernels sum in other orders; float32's own error on these outputs, measured as a
+float64 forward's distance from the vectors, is <= 1.3e-4).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -14,6 +18,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from conftest import to_device
 from litevggt.heads.dpt import DPTHead
 from litevggt.heads.track import TrackHead
 
@@ -22,10 +27,14 @@ MANIFEST = Path(__file__).resolve().parent / "data" / "vggt1b_params.tsv"  # cop
 CASES = ("sq", "rect", "b2", "single", "chunk")
 TRACK_CASES = ("sq", "rect", "b2", "single")  # the chunk case has no queries
 RTOL = ATOL = 1e-5
+DEVICE_TOL = 1e-3  # float32 off the CPU (TF32 off): see the module docstring
 PATCH_START_IDX = 5
 
 
 def assert_close(actual: torch.Tensor, expected: torch.Tensor) -> None:
+    if actual.device.type != "cpu":
+        torch.testing.assert_close(actual.cpu(), expected, rtol=DEVICE_TOL, atol=DEVICE_TOL)
+        return
     torch.testing.assert_close(actual, expected, rtol=RTOL, atol=ATOL)
 
 
@@ -64,6 +73,18 @@ def heads(modules_cfg, state_dict) -> dict[str, torch.nn.Module]:
         "point_head": _build_dpt(modules_cfg, state_dict, "point_head"),
         "track_head": _build_track(modules_cfg, state_dict),
     }
+
+
+_ON_DEVICE: dict = {}
+
+
+def _heads_on(heads: dict, device: torch.device) -> dict:
+    """The heads on ``device`` (copies per device; the CPU ones are the module's own)."""
+    if device.type == "cpu":
+        return heads
+    if device.type not in _ON_DEVICE:
+        _ON_DEVICE[device.type] = {k: copy.deepcopy(m).to(device) for k, m in heads.items()}
+    return _ON_DEVICE[device.type]
 
 
 def _load_case(name: str) -> tuple[dict, list[torch.Tensor], dict]:
@@ -110,8 +131,10 @@ def test_vggt1b_key_layout():
 # --------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("case", CASES)
-def test_dpt_heads_parity(heads, case):
+def test_dpt_heads_parity(heads, case, device):
+    heads = _heads_on(heads, device)
     inputs, tokens, expected = _load_case(case)
+    inputs, tokens = to_device(inputs, device), to_device(tokens, device)
     with torch.no_grad():
         depth, depth_conf = heads["depth_head"](tokens, inputs["images"], PATCH_START_IDX)
         points, points_conf = heads["point_head"](tokens, inputs["images"], PATCH_START_IDX)
@@ -122,8 +145,10 @@ def test_dpt_heads_parity(heads, case):
 
 
 @pytest.mark.parametrize("case", TRACK_CASES)
-def test_track_head_parity(heads, case):
+def test_track_head_parity(heads, case, device):
+    heads = _heads_on(heads, device)
     inputs, tokens, expected = _load_case(case)
+    inputs, tokens = to_device(inputs, device), to_device(tokens, device)
     with torch.no_grad():
         tracks, vis, conf = heads["track_head"](tokens, inputs["images"], PATCH_START_IDX, inputs["query_points"])
     assert len(tracks) == 4
