@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,20 @@ DATA = Path(__file__).parent / "data"
 CASES = ("sq", "rect", "b2", "single", "chunk")
 
 torch.set_num_threads(max(1, min(torch.get_num_threads(), 4)))
+
+
+def optional_import(name: str, why: str):
+    """Import an optional dependency, or skip the test (or the module, at module level) saying why.
+
+    Unlike ``pytest.importorskip`` (pytest >= 9 skips only on ModuleNotFoundError), a module that is
+    installed but cannot be loaded also skips: e.g. open3d without the system's libusb-1.0.so.0 raises
+    ``ImportError: libusb-1.0.so.0: cannot open shared object file``, and a library loaded with ctypes
+    raises OSError. The skip reason names the module, what it is needed for and the error.
+    """
+    try:
+        return importlib.import_module(name)
+    except (ImportError, OSError) as e:
+        pytest.skip(f"{name} cannot be imported ({why}): {type(e).__name__}: {e}", allow_module_level=True)
 
 
 def load_case(name: str) -> tuple[dict, dict, dict]:
@@ -107,6 +122,12 @@ def device(request) -> torch.device:
     """
     with strict_fp32():
         yield torch.device(request.param)
+
+
+def needs_float64(device) -> None:
+    """Skip on MPS, which has no float64, a test whose claim is made in float64."""
+    if torch.device(device).type == "mps":
+        pytest.skip("MPS has no float64; this claim is checked in float64")
 
 
 def to_device(obj, device):

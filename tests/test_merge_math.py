@@ -1,6 +1,11 @@
 """Properties of the merging math (litevggt.merge): config, GA map, partition, matching, merge.
 
 Brute-force references are plain Python loops over frames, cells and sources on small problems.
+
+The tests taking ``device`` build partitions, plans and merges on that device (``pytest -m device``) and
+hold them to the CPU's claims: integer results (roles, assignments, sizes, tie-breaks) exactly, float64
+means and gradients to the same 1e-12 / default tolerances (float64 sums in another order differ by
+~1e-16 relative), bfloat16 / float32 merges to the rounding of their result as on the CPU.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from conftest import needs_float64
 from litevggt.merge import (
     MergeConfig,
     TokenRole,
@@ -236,16 +242,32 @@ def test_ga_map_fuses_normalised_maps_and_is_deterministic():
         ga_map(None, tok, cfg, patch_size=14)
 
 
+def test_ga_map_on_the_device_equals_the_cpu(device):
+    """The GA map (Sobel gradients, windowed variance of projected tokens, per-frame normalisation) on the
+    device. float32 on both sides: the maps lie in [0, 1] and other summation orders move them by ~1e-7;
+    atol 1e-5 is what an error in padding, the projection or the normalisation would exceed by far."""
+    g = torch.Generator().manual_seed(2)
+    imgs = torch.rand(2, 3, 3, 42, 56, generator=g)
+    tok = torch.randn(2, 3, 12, 64, generator=g)
+    cfg = MergeConfig()
+    want = ga_map(imgs, tok, cfg, patch_size=14)
+    got = ga_map(imgs.to(device), tok.to(device), cfg, patch_size=14)
+    assert got.device.type == device.type and got.shape == want.shape == (2, 3, 3, 4)
+    torch.testing.assert_close(got.cpu(), want, rtol=1e-5, atol=1e-5)
+
+
 # ---------------------------------------------------------------------------------------- partition
 @pytest.mark.parametrize("grid, stride", [((4, 6), (2, 2)), ((5, 7), (2, 2)), ((28, 37), (2, 2)),
                                           ((5, 4), (3, 2)), ((3, 5), (1, 1))])
-def test_partition_matches_brute_force(grid, stride):
+def test_partition_matches_brute_force(grid, stride, device):
+    needs_float64(device)
     Hp, Wp = grid
     B, S, T = 2, 3 if Hp * Wp < 200 else 2, 5
     scores = _distinct_scores(B, S, Hp, Wp, seed=Hp * Wp)
     cfg = MergeConfig.paper(anchor_stride=stride, protect_ratio=0.2)  # the paper's order (brute force below)
-    part = build_partition(scores, T, cfg)
-    assert torch.equal(part.role, _reference_roles(scores, T, cfg))
+    part = build_partition(scores.to(device), T, cfg)
+    assert part.role.device.type == device.type
+    assert torch.equal(part.role.cpu(), _reference_roles(scores, T, cfg))
     P = T + Hp * Wp
     role = part.role.view(B, S, P)
     assert torch.all(role[:, :, :T] != SRC) and torch.all(role[:, 0] != SRC)  # specials, first frame
@@ -346,21 +368,24 @@ def _brute_force_destinations(part, metric, window=None):
 
 
 @pytest.mark.parametrize("chunk", [None, 1, 7])
-def test_match_equals_brute_force_cosine_argmax(chunk):
+def test_match_equals_brute_force_cosine_argmax(chunk, device):
+    needs_float64(device)
     B, S, T, Hp, Wp, C = 2, 3, 2, 3, 5, 6
     N = S * (T + Hp * Wp)
     cfg = MergeConfig(match_chunk_size=chunk)
-    part = build_partition(_distinct_scores(B, S, Hp, Wp), T, cfg)
+    part = build_partition(_distinct_scores(B, S, Hp, Wp), T, cfg)  # the brute force reads it on the CPU
     metric = _metric(B, N, C)
-    plan = match(part, metric, cfg)
-    assert torch.equal(plan.destination(), _brute_force_destinations(part, metric))
+    plan = match(build_partition(_distinct_scores(B, S, Hp, Wp).to(device), T, cfg), metric.to(device), cfg)
+    assert plan.assign.device.type == device.type
+    assert torch.equal(plan.destination().cpu(), _brute_force_destinations(part, metric))
 
 
-def test_match_breaks_ties_to_the_lowest_slot():
+def test_match_breaks_ties_to_the_lowest_slot(device):
+    needs_float64(device)
     B, S, T, Hp, Wp = 1, 2, 1, 2, 2
     N = S * (T + Hp * Wp)
-    part = build_partition(_distinct_scores(B, S, Hp, Wp), T, MergeConfig(protect_ratio=0.0))
-    metric = torch.ones(B, N, 4)  # every similarity equal
+    part = build_partition(_distinct_scores(B, S, Hp, Wp).to(device), T, MergeConfig(protect_ratio=0.0))
+    metric = torch.ones(B, N, 4, device=device)  # every similarity equal (max(dim).indices: the first maximum)
     plan = match(part, metric, MergeConfig())
     src = part.role[0] == SRC
     assert src.any() and torch.all(plan.assign[0][src] == 0)
@@ -383,18 +408,19 @@ def test_frame_window_is_respected():
 
 
 # ---------------------------------------------------------------------------------------- merge / unmerge
-def _plan(B=2, S=3, T=5, Hp=5, Wp=7, C=8, cfg=None, dtype=torch.float64):
+def _plan(B=2, S=3, T=5, Hp=5, Wp=7, C=8, cfg=None, dtype=torch.float64, device="cpu"):
     cfg = cfg or MergeConfig.paper(protect_ratio=0.12)  # k = 4 on a 5x7 grid; the paper's order (padding)
     scores = _distinct_scores(B, S, Hp, Wp)
     scores[:, :, -1] -= 1.0  # keep the partial cells (last row / column) unprotected ...
     scores[:, :, :, -1] -= 1.0
     scores[-1, -1, 0:2, 0:2] += 10.0  # ... and fully protect one cell of the last item: its K is smaller
-    part = build_partition(scores, T, cfg)
-    return match(part, _metric(B, S * (T + Hp * Wp), C, dtype=dtype), cfg)
+    part = build_partition(scores.to(device), T, cfg)
+    return match(part, _metric(B, S * (T + Hp * Wp), C, dtype=dtype).to(device), cfg)
 
 
-def test_assign_is_a_valid_cover_and_merge_is_the_slot_mean():
-    plan = _plan()
+def test_assign_is_a_valid_cover_and_merge_is_the_slot_mean(device):
+    needs_float64(device)
+    plan = _plan(device=device)
     part = plan.partition
     B, N, K = plan.batch_size, plan.num_tokens, plan.num_slots
     assert part.padded and int(part.kept_len[1]) < K
@@ -403,14 +429,14 @@ def test_assign_is_a_valid_cover_and_merge_is_the_slot_mean():
     kept = part.role != SRC
     assert torch.equal(plan.assign[kept], part.slot_of[kept])
     assert torch.all(part.is_absorber.gather(1, plan.assign)[~kept])  # sources land on absorbers
-    assert torch.equal(plan.sizes.sum(1), torch.full((B,), N))
+    assert torch.equal(plan.sizes.sum(1), torch.full((B,), N, device=device))
     assert torch.all(plan.sizes[~part.kept_mask] == 0) and torch.all(plan.sizes[part.kept_mask] >= 1)
     assert torch.all(plan.sizes[~part.is_absorber & part.kept_mask] == 1)  # protected absorb nothing
     # kept_idx lists each kept position once, in increasing order
     for b in range(B):
         idx = part.kept_idx[b, : int(part.kept_len[b])]
         assert torch.equal(idx, kept[b].nonzero().flatten())
-    x = torch.randn(B, N, 3, 4, dtype=torch.float64)
+    x = torch.randn(B, N, 3, 4, dtype=torch.float64).to(device)
     y = merge(plan, x)
     assert y.shape == (B, K, 3, 4)
     for b in range(B):
@@ -421,21 +447,22 @@ def test_assign_is_a_valid_cover_and_merge_is_the_slot_mean():
     back = unmerge(plan, y)
     single = plan.sizes.gather(1, plan.assign) == 1  # [B, N]
     assert torch.equal(back[single], x[single])
-    assert torch.equal(back, y[torch.arange(B)[:, None], plan.assign])
-    const = torch.full((B, N, 5), 1.25, dtype=torch.float64)
+    assert torch.equal(back, y[torch.arange(B, device=device)[:, None], plan.assign])
+    const = torch.full((B, N, 5), 1.25, dtype=torch.float64, device=device)
     assert torch.equal(merge(plan, const)[part.kept_mask], torch.full((int(part.kept_len.sum()), 5), 1.25,
-                                                                       dtype=torch.float64))
+                                                                       dtype=torch.float64, device=device))
 
 
 @pytest.mark.parametrize("protection", ["protect_first", "anchors_first"])
-def test_batch_equals_items_one_by_one(protection):
+def test_batch_equals_items_one_by_one(protection, device):
+    needs_float64(device)
     B, S, T, Hp, Wp, C = 3, 3, 5, 5, 7, 8
     N = S * (T + Hp * Wp)
     cfg = MergeConfig(match_chunk_size=5, protection=protection)
     scores = _distinct_scores(B, S, Hp, Wp)
     scores[1, 2, 0:2, 0:2] += 10.0  # item 1 has a smaller K
-    metric = _metric(B, N, C)
-    x = torch.randn(B, N, C, dtype=torch.float64)
+    scores, metric = scores.to(device), _metric(B, N, C).to(device)
+    x = torch.randn(B, N, C, dtype=torch.float64).to(device)
     plan = match(build_partition(scores, T, cfg), metric, cfg)
     # the paper's order: the fully protected cell of item 1 lowers its K (padding); anchors first: one K
     assert len(set(plan.kept_len.tolist())) == (2 if protection == "protect_first" else 1)
@@ -477,30 +504,33 @@ def test_naive_partition_is_seeded_random_one_per_cell():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16, torch.float32])
-def test_merge_unmerge_preserve_dtype_and_device(dtype):
-    plan = _plan(dtype=dtype)
-    x = torch.randn(plan.batch_size, plan.num_tokens, 6).to(dtype)
+def test_merge_unmerge_preserve_dtype_and_device(dtype, device):
+    needs_float64(device)
+    plan = _plan(dtype=dtype, device=device)
+    x = torch.randn(plan.batch_size, plan.num_tokens, 6).to(device, dtype)
     y = merge(plan, x)
     z = unmerge(plan, y)
     assert y.dtype == z.dtype == dtype and y.device == z.device == x.device
     # reference: slot means computed in float64 from the float64 values of x, with explicit loops
-    xd = x.double()
+    xd, assign = x.double().cpu(), plan.assign.cpu()
     ref = torch.zeros(plan.batch_size, plan.num_slots, x.shape[-1], dtype=torch.float64)
     for b in range(plan.batch_size):
         for n in range(plan.num_tokens):
-            ref[b, plan.assign[b, n]] += xd[b, n]
-    ref = ref / plan.sizes.clamp_min(1)[..., None].double()
+            ref[b, assign[b, n]] += xd[b, n]
+    ref = ref / plan.sizes.cpu().clamp_min(1)[..., None].double()
     tol = {torch.float64: 1e-12, torch.float32: 1e-6, torch.bfloat16: 1e-2}[dtype]  # rounding of the result
-    torch.testing.assert_close(y.double(), ref, rtol=tol, atol=tol)
-    torch.testing.assert_close(z.double(), ref.gather(1, plan.assign[..., None].expand(-1, -1, x.shape[-1])),
+    torch.testing.assert_close(y.double().cpu(), ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(z.double().cpu(), ref.gather(1, assign[..., None].expand(-1, -1, x.shape[-1])),
                                rtol=tol, atol=tol)
     bias = attention_bias(plan, dtype)
     assert bias.dtype == dtype and bias.device == x.device
 
 
-def test_attention_bias():
-    plan = _plan()
+def test_attention_bias(device):
+    needs_float64(device)
+    plan = _plan(device=device)
     bias = attention_bias(plan, torch.float32)  # size-weighted
+    assert bias.device.type == device.type
     assert bias.shape == (plan.batch_size, 1, 1, plan.num_slots)
     b = bias[:, 0, 0]
     assert torch.all(torch.isinf(b[~plan.kept_mask]) & (b[~plan.kept_mask] < 0))
@@ -508,7 +538,7 @@ def test_attention_bias():
     assert plan.padded
     flat = attention_bias(plan, torch.float32, size_weighted=False)[:, 0, 0]
     assert torch.all(flat[plan.kept_mask] == 0) and torch.all(torch.isinf(flat[~plan.kept_mask]))
-    unpadded = _plan(B=1)
+    unpadded = _plan(B=1, device=device)
     assert not unpadded.padded and attention_bias(unpadded, torch.float32, size_weighted=False) is None
 
 
@@ -534,13 +564,14 @@ def test_stats_and_build_plan_end_to_end():
         build_partition(None, T, MergeConfig(), shape=(1, 1, 2, 2))
 
 
-def test_merge_and_unmerge_are_differentiable():
-    plan = _plan()
-    x = torch.randn(plan.batch_size, plan.num_tokens, 3, dtype=torch.float64, requires_grad=True)
+def test_merge_and_unmerge_are_differentiable(device):
+    needs_float64(device)
+    plan = _plan(device=device)
+    x = torch.randn(plan.batch_size, plan.num_tokens, 3, dtype=torch.float64, device=device, requires_grad=True)
     merge(plan, x).sum().backward()
     size_of = plan.sizes.gather(1, plan.assign).double()  # [B, N]
     torch.testing.assert_close(x.grad, (1 / size_of)[..., None].expand_as(x))
-    y = torch.randn(plan.batch_size, plan.num_slots, 3, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(plan.batch_size, plan.num_slots, 3, dtype=torch.float64, device=device, requires_grad=True)
     unmerge(plan, y).sum().backward()
     torch.testing.assert_close(y.grad, plan.sizes.double()[..., None].expand_as(y))
 
