@@ -6,7 +6,15 @@ block equals a brute-force reference written with per-slot loops over the plan.
 - every merging layer's output equals the reference computed with its plan (so a layer that ran full
   attention instead, or a plan built from anything but ``norm1(x)``, fails);
 - the same for the head-major branch used with a foreign RoPE module (patching upstream's classes),
-  for ``set_merge_config``, and for B > 1.
+  for ``set_merge_config``, and for B > 1;
+- merged attention with and without the size-weighted bias equals the reference in both of its forms
+  (an SDPA mask, and the extra head channel that CUDA uses by default to keep flash kernels), and the
+  two forms agree.
+
+The tests taking ``device`` run on every device (``pytest -m device``) in float32 with TF32 off, at the
+CPU's tolerances: rtol 1e-4 / atol 1e-5 against the loop reference is ~1000x float32's unit roundoff on
+one block whose outputs are O(1), far above what another kernel's summation order moves (~1e-6), and far
+below what a wrong plan, a missing bias or full attention moves (> 1e-4, asserted where it applies).
 """
 
 from __future__ import annotations
@@ -20,16 +28,16 @@ from torch import nn
 import litevggt
 from litevggt import LiteVGGT, MergeConfig, VGGT, VGGTConfig
 from litevggt.layers import RotaryEmbedding2D
-from litevggt.merge import match
+from litevggt.merge import match, merged_attention
 from litevggt.testing import randomize_weights
 
 DEPTH = 4
 
 
-def _model(seed=0):
+def _model(seed=0, device="cpu"):
     torch.manual_seed(seed)
     cfg = VGGTConfig.tiny(enable_track=False, enable_point=False, depth=DEPTH, intermediate_layer_idx=(0, 1, 2, 3))
-    return randomize_weights(VGGT(cfg), seed).eval()
+    return randomize_weights(VGGT(cfg), seed).eval().to(device)
 
 
 def _images(B=1, S=3, H=56, W=42, seed=0):
@@ -43,17 +51,24 @@ def reference_block(blk: nn.Module, x: torch.Tensor, pos: torch.Tensor | None, p
     of theirs (after the q/k norms and RoPE); attention runs over the slots with at least one member;
     every position gets its slot's output; then LayerScale, residual and the MLP on all tokens.
     """
-    attn = blk.attn
-    B, N, C = x.shape
+    out = reference_attention(blk.attn, blk.norm1(x), pos, plan)
+    x = x + blk.ls1(out)
+    return x + blk.ls2(blk.mlp(blk.norm2(x)))
+
+
+def reference_attention(attn: nn.Module, y: torch.Tensor, pos: torch.Tensor | None, plan,
+                        size_weighted: bool = False) -> torch.Tensor:
+    """The merged attention of :func:`reference_block` on the normalised input ``y`` [B, N, C]; with
+    ``size_weighted``, each key's logit gets log(its slot's member count) (proportional attention)."""
+    B, N, C = y.shape
     h = attn.num_heads
     d = C // h
-    y = blk.norm1(x)
     qkv = attn.qkv(y).view(B, N, 3, h, d)
     q, k, v = attn.q_norm(qkv[:, :, 0]), attn.k_norm(qkv[:, :, 1]), qkv[:, :, 2]  # [B, N, h, d]
     if attn.rope is not None and pos is not None:
         q = attn.rope(q.transpose(1, 2), pos).transpose(1, 2)
         k = attn.rope(k.transpose(1, 2), pos).transpose(1, 2)
-    out = torch.empty(B, N, C)
+    out = y.new_empty(B, N, C)
     for b in range(B):
         assign = plan.assign[b].tolist()
         slots = sorted(set(assign))
@@ -64,13 +79,15 @@ def reference_block(blk: nn.Module, x: torch.Tensor, pos: torch.Tensor | None, p
         heads = []
         for i in range(h):
             logits = qm[:, i] @ km[:, i].T / math.sqrt(d)  # [K, K]
+            if size_weighted:
+                logits = logits + torch.tensor([math.log(len(members[s])) for s in slots], dtype=logits.dtype,
+                                               device=logits.device)
             heads.append(torch.softmax(logits, dim=-1) @ vm[:, i])  # [K, d]
         o = attn.proj(torch.cat(heads, dim=-1))  # [K, C]
         row = {s: j for j, s in enumerate(slots)}
         for n in range(N):
             out[b, n] = o[row[assign[n]]]
-    x = x + blk.ls1(out)
-    return x + blk.ls2(blk.mlp(blk.norm2(x)))
+    return out
 
 
 def _capture(model):
@@ -129,9 +146,9 @@ def _check_layers(model, images, merge: MergeConfig):
     MergeConfig.naive(recompute_layers=(0, 2)),                 # naive: partition redrawn per plan
 ], ids=["cache", "every_layer", "start_layer", "naive"])
 @pytest.mark.parametrize("B", [1, 2])
-def test_every_global_layer_merges_with_its_plan(merge, B):
-    model = LiteVGGT.from_vggt(_model(), merge=merge)
-    stats = _check_layers(model, _images(B=B), merge)
+def test_every_global_layer_merges_with_its_plan(merge, B, device):
+    model = LiteVGGT.from_vggt(_model(device=device), merge=merge)
+    stats = _check_layers(model, _images(B=B).to(device), merge)
     if merge.recompute_layers == (0, 2):
         assert stats.plans[0] is not stats.plans[2]
 
@@ -192,3 +209,36 @@ def test_set_merge_config_switches_the_mechanism():
     litevggt.set_merge_config(base, MergeConfig(recompute_layers=(0, 2)))
     with torch.no_grad():
         assert torch.equal(base(x)["depth"], merged)
+
+
+@pytest.mark.parametrize("size_weighted", [False, True], ids=["plain", "size_weighted"])
+def test_merged_attention_bias_forms_equal_the_reference(size_weighted, device):
+    """Padded plans (B = 2, the paper's order with 30% protection: the items keep different K), every plan
+    layer: the mask form, the extra-channel form and ``auto`` (channel on CUDA, mask elsewhere) equal the
+    loop reference, with and without log(slot size) on the keys; the two forms agree to float32 rounding."""
+    merge = MergeConfig.paper(protect_ratio=0.3, recompute_layers=(0, 2), size_weighted=size_weighted)
+    model = LiteVGGT.from_vggt(_model(device=device), merge=merge)
+    images = torch.rand(2, 5, 3, 70, 56, generator=torch.Generator().manual_seed(1)).to(device)
+    seen, hooks = _capture(model)
+    try:
+        with torch.no_grad():
+            model(images)
+    finally:
+        for hk in hooks:
+            hk.remove()
+    plans = model.aggregator.last_merge_stats.plans
+    assert sorted(plans) == [0, 2] and any(p.partition.padded for p in plans.values())
+    for L, plan in plans.items():
+        attn = model.aggregator.global_blocks[L].attn
+        with torch.no_grad():
+            y = model.aggregator.global_blocks[L].norm1(seen[L]["x"])
+            pos = seen[L]["pos"]
+            ref = reference_attention(attn, y, pos, plan, size_weighted)
+            forms = {mode: merged_attention(attn, y, pos, plan, size_weighted, mode)
+                     for mode in ("mask", "channel", "auto")}
+            other = reference_attention(attn, y, pos, plan, not size_weighted)
+        for mode, got in forms.items():
+            assert got.device.type == device.type
+            torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5, msg=lambda m: f"layer {L} {mode}: {m}")
+        torch.testing.assert_close(forms["channel"], forms["mask"], rtol=1e-5, atol=1e-6)
+        assert (other - ref).abs().max() > 1e-4, f"layer {L}: the size bias changed nothing"
