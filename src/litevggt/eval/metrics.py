@@ -73,6 +73,7 @@ __all__ = [
     "Similarity", "umeyama", "icp", "align_cameras",
     "to_4x4", "camera_centers", "rotation_angle_deg", "ate", "are", "rpe",
     "relative_pose_errors", "pose_auc", "auc_histogram", "auc_from_histogram",
+    "pose_accuracy", "aligned_chamfer",
 ]
 
 #: Tanks and Temples training scenes: the base F1 thresholds (metres) as the paper's Table 3 prints them
@@ -531,3 +532,61 @@ def pose_auc(rot_err, trans_err, thresholds: Iterable[int] = AUC_THRESHOLDS) -> 
     n = int(np.asarray(rot_err).size)
     h = auc_histogram(rot_err, trans_err, ths[-1])
     return {f"auc@{T}": auc_from_histogram(h, n, T) for T in ths}
+
+
+# ------------------------------------------------------------------------------------------------
+# summaries for the camera / correspondence study (issue 24)
+# ------------------------------------------------------------------------------------------------
+def pose_accuracy(pred_extrinsics, gt_extrinsics, thresholds: Iterable[int] = (5, 15, 30),
+                  auc_thresholds: Iterable[int] = (5, 10, 30)) -> Dict[str, float]:
+    """Relative-pose summary over all pairs ``i < j`` (:func:`relative_pose_errors`):
+
+    ``rra@T`` / ``rta@T`` (percent of pairs with rotation / translation-direction error below ``T``
+    degrees), ``auc@T`` (:func:`pose_auc`), ``rot_err`` / ``tdir_err`` (mean pair errors, degrees) and
+    ``rot_err_first`` / ``tdir_err_first`` (the mean over the pairs ``(0, j)``: each frame against the
+    first, the reference frame VGGT predicts in). Needs at least 2 frames.
+    """
+    r, t = relative_pose_errors(pred_extrinsics, gt_extrinsics)
+    if r.size == 0:
+        raise ValueError("pose_accuracy needs at least 2 frames")
+    out: Dict[str, float] = {}
+    for T in sorted({int(x) for x in thresholds}):
+        out[f"rra@{T}"] = 100.0 * float(np.mean(r < T))
+        out[f"rta@{T}"] = 100.0 * float(np.mean(t < T))
+    out.update(pose_auc(r, t, auc_thresholds))
+    S = to_4x4(gt_extrinsics).shape[0]
+    first = np.arange(S - 1)  # combinations order: the pairs (0, j) come first
+    out["rot_err"], out["tdir_err"] = float(np.mean(r)), float(np.mean(t))
+    out["rot_err_first"], out["tdir_err_first"] = float(np.mean(r[first])), float(np.mean(t[first]))
+    return out
+
+
+def aligned_chamfer(pred_points, gt_points, valid=None, *, max_points: int = 20_000, seed: int = 0,
+                    with_scale: bool = True, workers: int = 1) -> Dict[str, float]:
+    """World-point Chamfer after alignment: Umeyama Sim(3) (SE(3) without scale) fitted on corresponding
+    pixels ``pred_points[k] <-> gt_points[k]``, then ``acc`` (pred -> gt), ``comp`` (gt -> pred) and
+    ``chamfer = acc + comp`` (mean nearest-neighbour distances, unclipped, GT units) and ``pixel_err`` (mean
+    distance of corresponding points after the fit).
+
+    Args:
+        pred_points, gt_points: ``[..., 3]`` of the same shape (point maps); valid: bool ``[...]`` or None.
+        max_points: a fixed-seed random subset of at most this many valid pixels is used.
+    """
+    p = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
+    g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    if p.shape != g.shape:
+        raise ValueError(f"pred_points and gt_points differ in shape: {p.shape} vs {g.shape}")
+    keep = np.isfinite(p).all(1) & np.isfinite(g).all(1)
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool).reshape(-1)
+    idx = np.flatnonzero(keep)
+    if idx.size < 3:
+        raise ValueError(f"aligned_chamfer needs at least 3 valid points; got {idx.size}")
+    if idx.size > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
+    p, g = p[idx], g[idx]
+    pa = umeyama(p, g, with_scale=with_scale).apply(p)
+    acc = accuracy(pa, g, workers=workers)
+    comp = completeness(pa, g, workers=workers)
+    return {"acc": float(acc), "comp": float(comp), "chamfer": float(acc + comp),
+            "pixel_err": float(np.linalg.norm(pa - g, axis=1).mean())}

@@ -123,6 +123,10 @@ class SourceConfig:
             with ``cache``) and draw every sample's frames from them (a random subset in path order:
             varied baselines, and rendering no longer dominates a CPU step); null: render exactly the
             sample's frames. Must be at least ``data.frames[1]``.
+        rooms: synthetic: ``"default"`` (``Scene.random``: one room structure, varied details) or
+            ``"varied"`` (:func:`litevggt.data.wide.random_varied_scene`: size, materials, posters,
+            objects and lights all drawn per scene). ``trajectories`` may then also name ``"wide"``
+            (:func:`litevggt.data.wide.wide_trajectory`: relative rotations up to 180 deg, parallax).
     """
 
     kind: str = "synthetic"
@@ -137,6 +141,7 @@ class SourceConfig:
     nearby: float = 2.0
     cache: int = 0
     pool_frames: int | None = None
+    rooms: str = "default"
 
     def __post_init__(self) -> None:
         o = "SourceConfig"
@@ -162,10 +167,16 @@ class SourceConfig:
                 _fail(f"{o}.render_size must be [H, W] (ints >= 14) or null; got {rs!r}")
             object.__setattr__(self, "render_size", tuple(rs))
         from ..data.synthetic import TRAJECTORIES
+        from ..data.wide import ROOM_KINDS, WIDE_TRAJECTORIES
 
+        kinds = TRAJECTORIES + WIDE_TRAJECTORIES
         t = self.trajectories
-        if not (isinstance(t, (list, tuple)) and t and all(x in TRAJECTORIES for x in t)):
-            _fail(f"{o}.trajectories must be a non-empty list of {TRAJECTORIES}; got {t!r}")
+        if not (isinstance(t, (list, tuple)) and t and all(x in kinds for x in t)):
+            _fail(f"{o}.trajectories must be a non-empty list of {kinds}; got {t!r}")
+        if self.rooms not in ROOM_KINDS:
+            _fail(f"{o}.rooms must be one of {ROOM_KINDS}; got {self.rooms!r}")
+        if self.rooms != "default" and self.kind != "synthetic":
+            _fail(f"{o}.rooms is for synthetic sources only; got kind {self.kind!r}")
         object.__setattr__(self, "trajectories", tuple(t))
         fov = _pair(o, "fov_x", self.fov_x, "float")
         if not 1.0 <= fov[0] <= fov[1] < 170.0:

@@ -158,7 +158,8 @@ class SyntheticSource(Source):
         return raw
 
     def _render(self, scene_seed: int, S: int) -> RawSample:
-        from ..data.synthetic import Scene, camera_trajectory, load_textures, pinhole_intrinsics
+        from ..data.synthetic import camera_trajectory, load_textures, pinhole_intrinsics
+        from ..data.wide import make_scene, wide_trajectory
 
         with self._lock:
             if self._textures is None:
@@ -167,13 +168,17 @@ class SyntheticSource(Source):
         kind = self.cfg.trajectories[int(own.integers(len(self.cfg.trajectories)))]
         fov = float(own.uniform(*self.cfg.fov_x))
         H, W = self.render_hw
-        scene = Scene.random(scene_seed)
-        E = camera_trajectory(scene, kind, S, scene_seed, dtype=torch.float64).float()  # [S, 3, 4]
+        scene = make_scene(scene_seed, self.cfg.rooms)
+        if kind == "wide":
+            E = wide_trajectory(scene, S, scene_seed, dtype=torch.float64).float()  # [S, 3, 4]
+        else:
+            E = camera_trajectory(scene, kind, S, scene_seed, dtype=torch.float64).float()  # [S, 3, 4]
         K = pinhole_intrinsics(S, H, W, fov)  # [S, 3, 3]
         images, depth = scene.render(E, K, H, W, textures=self._textures)  # [S, 3, H, W], [S, H, W]
         return RawSample(images=images.permute(0, 2, 3, 1).contiguous().numpy(), depths=depth.numpy(),
                          extrinsics=E.double().numpy(), intrinsics=K.double().numpy(),
-                         name=f"synthetic_{scene_seed}_{kind}", ids=list(range(S)))
+                         name=f"synthetic_{scene_seed}_{kind}" + ("" if self.cfg.rooms == "default" else f"_{self.cfg.rooms}"),
+                         ids=list(range(S)))
 
 
 class ReaderSource(Source):
