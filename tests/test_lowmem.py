@@ -1,4 +1,13 @@
-"""Low-memory inference (litevggt.lowmem): the chunked forward equals the normal one."""
+"""Low-memory inference (litevggt.lowmem): the chunked forward equals the normal one.
+
+The tests taking ``device`` run on every device (``pytest -m device``), float32 with TF32 off. Bound on
+the CPU: 1e-5 relative to the output's largest magnitude (what enable_low_memory documents; measured
+~1e-6). Off the CPU: DEVICE_REL = 5e-5. Chunking changes the GEMM shapes (so cuBLAS' kernel choice and
+summation order), and CUDA's index_add_ sums the merged q/k/v with atomics, in no fixed order; float32's
+own error on these outputs, measured as a float64 forward's distance from the upstream vectors, is
+<= 2e-6 of their largest magnitude, so two orders differ by <= 4e-6: 5e-5 leaves 10x, and stays 100x
+below what bf16 taps move (~4e-3).
+"""
 
 from __future__ import annotations
 
@@ -13,10 +22,17 @@ from litevggt.testing import randomize_weights
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
-def _model(merge: MergeConfig | None, seed: int = 0, **cfg_kw):
+DEVICE_REL = 5e-5  # off the CPU: see the module docstring
+
+
+def _model(merge: MergeConfig | None, seed: int = 0, device="cpu", **cfg_kw):
     cfg = VGGTConfig.tiny(enable_track=False, **cfg_kw)
     model = litevggt.VGGT(cfg) if merge is None else litevggt.LiteVGGT(cfg, merge)
-    return randomize_weights(model, seed).eval()
+    return randomize_weights(model, seed).eval().to(device)
+
+
+def _bound(device) -> float:
+    return 1e-5 if torch.device(device).type == "cpu" else DEVICE_REL
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -48,14 +64,14 @@ MERGES = {
 
 
 @pytest.mark.parametrize("name", sorted(MERGES))
-def test_low_memory_equals_normal_forward(name):
+def test_low_memory_equals_normal_forward(name, device):
     """B = 2, non-square frames, chunk sizes that divide neither S nor N, several query chunks."""
-    model = _model(MERGES[name])
-    images = torch.rand(2, 5, 3, 56, 70, generator=torch.Generator().manual_seed(1))
+    model = _model(MERGES[name], device=device)
+    images = torch.rand(2, 5, 3, 56, 70, generator=torch.Generator().manual_seed(1)).to(device)
     ref, low, rs, ls = _both(model, images, frame_chunk=2, token_chunk=37, query_chunk=29, head_chunk=3)
     for k in KEYS:
-        assert low[k].shape == ref[k].shape
-        assert _rel(low[k], ref[k]) <= 1e-5, (name, k, _rel(low[k], ref[k]))
+        assert low[k].shape == ref[k].shape and low[k].device == ref[k].device
+        assert _rel(low[k], ref[k]) <= _bound(device), (name, k, _rel(low[k], ref[k]))
     if MERGES[name] is not None:
         assert ls is not None and ls.tokens_per_layer == rs.tokens_per_layer
         assert ls.plan_layers == rs.plan_layers
@@ -111,6 +127,38 @@ def test_reduced_precision_and_offloaded_taps():
     assert all(low[k].device.type == "cpu" and low[k].dtype == ref[k].dtype for k in KEYS)
     # bf16 keeps 8 bits of mantissa (relative step 2^-8 = 0.004): outputs move, but by less than that.
     assert 0 < max(dev.values()) < 0.05, dev
+
+
+@pytest.mark.parametrize("taps", ["device", "cpu"])
+def test_float32_taps_on_the_device_or_offloaded(taps, device):
+    """float32 taps kept on the compute device, or offloaded to host memory (pinned when the device is
+    CUDA) with the outputs offloaded too: the normal forward's taps and outputs. The offloaded taps are
+    read on the host as soon as the aggregator returns (an asynchronous copy still in flight would show)."""
+    model = _model(MergeConfig(), device=device)
+    images = torch.rand(1, 4, 3, 56, 56, generator=torch.Generator().manual_seed(4)).to(device)
+    offload = taps == "cpu"
+    with torch.inference_mode():
+        ref_taps = [None if t is None else t.cpu() for t in model.aggregator(images)[0]]
+        ref = {k: v.cpu() for k, v in model(images).items() if k in KEYS}
+        model.enable_low_memory(token_chunk=40, taps=taps, offload_outputs=offload)
+        try:
+            low_taps, _ = model.aggregator(images)
+            host = [None if t is None else t.clone() if t.device.type == "cpu" else t.cpu() for t in low_taps]
+            low = model(images)
+        finally:
+            model.disable_low_memory()
+    tap_device = device.type if taps == "device" else "cpu"
+    for i, (t, h, r) in enumerate(zip(low_taps, host, ref_taps)):
+        assert (t is None) == (r is None), i
+        if t is None:
+            continue
+        assert t.device.type == tap_device and t.dtype == torch.float32, i
+        if tap_device == "cpu" and device.type != "cpu":
+            assert t.is_pinned() == (device.type == "cuda"), i  # pinned host memory only for CUDA
+        assert _rel(h, r) <= _bound(device), (i, _rel(h, r))
+    for k in KEYS:
+        assert low[k].device.type == ("cpu" if offload else device.type), k
+        assert _rel(low[k].cpu(), ref[k]) <= _bound(device), (k, _rel(low[k].cpu(), ref[k]))
 
 
 def test_low_memory_refuses_autograd_and_bad_settings():

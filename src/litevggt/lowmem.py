@@ -21,7 +21,7 @@ this module, where
 In float32 the outputs equal the normal path's up to summation order (about 1e-6 relative). It is
 inference only: with autograd enabled the forward refuses (wrap the call in
 ``torch.inference_mode()``). Host copies run on the compute stream (asynchronous for the host, not
-overlapped with GPU compute).
+overlapped with GPU compute); the aggregator waits for them before it returns offloaded taps.
 
 :func:`litevggt.costs.memory_plan` predicts the peak of each mode and :func:`litevggt.costs.
 plan_low_memory` picks the chunk sizes and tap placement that fit a memory budget.
@@ -110,6 +110,7 @@ class TapStore:
         self.dtype, self.device = dtype, device
         self.pin = pin and device.type == "cpu"
         self.taps: dict[int, Tensor] = {}
+        self.pending: torch.device | None = None  # the source device of asynchronous copies not yet waited for
 
     def tap(self, layer: int) -> Tensor:
         if layer not in self.taps:
@@ -127,6 +128,15 @@ class TapStore:
         if dst.data_ptr() == x.data_ptr() and dst.stride() == x.stride():
             return  # the residual stream lives in this half already
         dst.copy_(x, non_blocking=self.pin)
+        if self.pin and x.device.type == "cuda":
+            self.pending = x.device
+
+    def wait(self) -> None:
+        """Block until the asynchronous copies into pinned host memory are done: the taps are returned to
+        the caller, who may read them on the host at once (the heads' reads are stream-ordered anyway)."""
+        if self.pending is not None:
+            torch.cuda.current_stream(self.pending).synchronize()
+            self.pending = None
 
 
 # ---------------------------------------------------------------------------------------- the forward
@@ -179,6 +189,7 @@ def aggregator_forward(agg: nn.Module, images: Tensor, keep_all_layers: bool | N
         else:
             _global_block(agg.global_blocks[layer], x, pos_global, lm, layer)
         store.write(layer, int(kind == "global"), x)
+    store.wait()
     outputs: list[Tensor | None] = [store.taps.get(i) for i in range(cfg.depth)]
     return outputs, agg.patch_start_idx
 
