@@ -385,6 +385,7 @@ def test_works_with_token_merging(model):
 
 
 # ------------------------------------------------------------------------------------ determinism
+@pytest.mark.device  # the torch and te cases run on CUDA (skipped with the reason elsewhere)
 @pytest.mark.parametrize("backend", ["emulate", "torch", "te"])
 def test_inference_is_deterministic_a_b_a(model, backend):
     # issue 11: with delayed scaling, A's outputs depended on what ran before (B). The torch backend's
@@ -606,6 +607,22 @@ def test_layer_tolerance_separates_accumulation_noise_from_wrong_fp8(model, imag
         assert found[wrong][0] >= 2 * LAYER_TOL, (wrong, found)
 
 
+def test_emulate_backend_on_the_device_equals_float64_emulation_per_layer(model, images, device):
+    """fp8='emulate' runs on any device: every FP8 Linear's output on the device against the float64
+    emulation of the same input. The E4M3 operands and their products are exact in float32; what is left
+    is float32 accumulation over K <= 256: measured <= 1e-6 on the CPU (asserted there, as in
+    test_layer_tolerance_...); off the CPU (TF32 off) 1e-5, 100x the float32 accumulation error of such
+    sums, still 1000x below any wrong FP8 path (>= 3.3e-2, see LAYER_TOL)."""
+    model, images = model.to(device), images.to(device)
+    assert apply_fp8(model, "emulate") == "emulate"
+    rels = layerwise_vs_emulate(model, images)
+    assert len(rels) == len(target_layers(model))
+    assert max(rels.values()) <= (1e-6 if device.type == "cpu" else 1e-5), rels
+    out = outputs(model, images)
+    assert all(out[k].device.type == device.type and torch.isfinite(out[k]).all() for k in KEYS)
+
+
+@pytest.mark.device  # FP8 on CUDA against the emulation, layer by layer (scripts/gpu_check.sh runs it first)
 @pytest.mark.skipif(not CUDA_FP8, reason=NO_CUDA_FP8)
 def test_torch_backend_on_gpu(model, images):
     model = model.cuda()
@@ -790,6 +807,7 @@ def test_te_layernorm_mlp_fusion_against_a_stub(model, images, stub_te, caplog):
     assert all(torch.equal(a, b) for a, b in zip(outputs(model, images).values(), ref.values()))
 
 
+@pytest.mark.device  # Transformer Engine on CUDA against the emulation, layer by layer
 @pytest.mark.skipif(not CUDA_FP8, reason=NO_CUDA_FP8)
 def test_te_backend_on_gpu(model, images):
     pytest.importorskip("transformer_engine", reason="Transformer Engine is not installed (pip install 'litevggt[fp8]')")
