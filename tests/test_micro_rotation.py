@@ -135,3 +135,50 @@ def test_training_source_with_varied_rooms_and_wide_paths():
         SourceConfig(rooms="castle")
     with pytest.raises(ValueError, match="trajectories"):
         SourceConfig(trajectories=("spiral",))
+
+
+def test_patch_correspondences_agree_with_exact_tracks():
+    """The attention-correspondence targets (patch level, from the normalised batch) are the exact
+    tracks of the patch centres into frame 0."""
+    from litevggt.data.synthetic import camera_trajectory
+    from litevggt.train.aux import patch_correspondences
+    from litevggt.train.data import depth_to_points
+
+    scene = Scene.random(4)
+    E = camera_trajectory(scene, "handheld", 3, seed=4)
+    K = pinhole_intrinsics(3, 42, 56, 65.0)
+    _, depth = scene.render(E, K, 42, 56, textures=load_textures())
+    cam, world, valid = depth_to_points(depth.numpy(), E.double().numpy(), K.double().numpy())
+    w = torch.from_numpy(world).float()[None]
+    En, _, wn, dn = normalize_camera_extrinsics_and_points_batch(
+        E[None], cam_points=torch.from_numpy(cam).float()[None], world_points=w, depths=depth[None],
+        point_masks=torch.from_numpy(valid)[None])
+    target, vis = patch_correspondences(wn, torch.from_numpy(valid)[None], dn, K[None], patch=14)
+    assert torch.equal(target[0, 0], torch.arange(12)) and vis[0, 0].all()  # frame 0 maps onto itself
+    cy, cx = torch.meshgrid(torch.arange(3) * 14 + 7, torch.arange(4) * 14 + 7, indexing="ij")
+    q = torch.stack([cx.reshape(-1), cy.reshape(-1)], -1).float()
+    for j in (1, 2):
+        tr, tv = exact_tracks(depth, E, K, q, frame=j, rel_tol=0.03)
+        want = (tr[0, :, 1].round().long() // 14).clamp(max=2) * 4 + (tr[0, :, 0].round().long() // 14).clamp(max=3)
+        assert torch.equal(vis[0, j], tv[0])
+        assert torch.equal(target[0, j][tv[0]], want[tv[0]])
+        assert tv[0].any()
+
+
+def test_aux_config_is_checked_and_old_runs_keep_their_resolved_config():
+    from litevggt.train.config import TrainConfig
+
+    base = dict(model="tiny", merge="none", data=DataConfig(image_size=28, frames=(2, 2), images_per_batch=2,
+                                                            aspects=(1.0, 1.0)))
+    plain = TrainConfig(**base)
+    d = plain.to_dict()
+    assert "aux" not in d and "rooms" not in d["data"]["sources"][0]  # what runs before issue 24 recorded
+    assert TrainConfig.from_dict(d) == plain
+    ok = TrainConfig(**base, aux={"attention_correspondence": {"weight": 0.5, "layer": 0, "heads": [1]}})
+    assert TrainConfig.from_dict(ok.to_dict()) == ok
+    with pytest.raises(ValueError, match="unknown aux"):
+        TrainConfig(**base, aux={"flow": {}})
+    with pytest.raises(ValueError, match="weight"):
+        TrainConfig(**base, aux={"attention_correspondence": {"weight": -1}})
+    with pytest.raises(ValueError, match="merge"):
+        TrainConfig(**dict(base, merge="paper"), aux={"attention_correspondence": {}})

@@ -384,6 +384,9 @@ class TrainConfig:
         keep_checkpoints: the newest checkpoints kept (older ones are deleted after a new one is complete).
         max_consecutive_skips: a run stops with an error after this many optimiser steps in a row were
             skipped for a non-finite loss or gradient.
+        aux: auxiliary losses that are not upstream's, or null: ``{"attention_correspondence": {"weight",
+            "layer", "heads", "depth_tol"}}`` (:mod:`litevggt.train.aux`; merging "none" and no activation
+            checkpointing).
     """
 
     model: str | Mapping[str, Any] = "vggt-1b"
@@ -406,6 +409,7 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_checkpoints: int = 2
     max_consecutive_skips: int = 100
+    aux: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
         o = "TrainConfig"
@@ -437,6 +441,22 @@ class TrainConfig:
         self.build_loss()  # the loss's own checks, with its messages
         self.merge_config()
         self.model_config()
+        if self.aux is not None:
+            from .aux import AUX_KINDS, AttentionCorrespondenceConfig
+
+            if not isinstance(self.aux, Mapping):
+                _fail(f"{o}.aux must be an object {{kind: options}} or null; got {self.aux!r}")
+            for kind, opts in self.aux.items():
+                if kind not in AUX_KINDS:
+                    _fail(f"unknown aux loss {'aux.' + str(kind)!r}; accepted: {', '.join(AUX_KINDS)}")
+                try:
+                    AttentionCorrespondenceConfig(**_from_mapping(AttentionCorrespondenceConfig, opts or {}, f"aux.{kind}"))
+                except TypeError as e:
+                    _fail(f"aux.{kind}: {e}")
+            if self.aux and self.merge_config().enabled:
+                _fail(f"{o}.aux (attention correspondence) needs merge 'none': it reads the plain global attention")
+            if self.aux and self.gradient_checkpointing:
+                _fail(f"{o}.aux (attention correspondence) cannot be combined with gradient_checkpointing")
 
     # -- resolved parts ----------------------------------------------------------------------------
     def model_config(self):
@@ -516,6 +536,12 @@ class TrainConfig:
             elif isinstance(v, (tuple, Mapping)):
                 v = _jsonable(v)
             out[f.name] = v
+        # keys added later are written only when set, so that runs written before them still resume
+        if out.get("aux") is None:
+            out.pop("aux", None)
+        for src in out["data"]["sources"]:
+            if src.get("rooms") == "default":
+                src.pop("rooms")
         return out
 
     def resolved(self) -> dict[str, Any]:

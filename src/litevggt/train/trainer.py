@@ -272,7 +272,10 @@ class Trainer:
         weights = resume_from / MODEL_FILE if resume_from is not None else config.checkpoint
         self.model = self._build_model(weights)
         self.loss = config.build_loss()
-        self.loss_keys = loss_keys(config.loss)
+        from .aux import build_aux
+
+        self.aux = build_aux(config.aux, self.model)
+        self.loss_keys = loss_keys(config.loss) + list(self.aux)
         names = [n for n, _ in self.model.named_parameters()]
         frozen = set(select_frozen(self.model, config.freeze))
         params = dict(self.model.named_parameters())
@@ -451,10 +454,17 @@ class Trainer:
     def losses(self, batch: Mapping[str, Any], model: Optional[nn.Module] = None) -> Dict[str, torch.Tensor]:
         """Forward the (prepared) batch and compute the loss terms."""
         model = model if model is not None else (self.ddp or self.model)
-        with self._autocast(), self._idle_heads_off():
-            preds = model(batch["images"])
-        with torch.autocast(self.device.type, enabled=False):
-            return self.loss(preds, batch)
+        with contextlib.ExitStack() as stack:
+            for fn, _ in self.aux.values():
+                stack.enter_context(fn.capturing())
+            with self._autocast(), self._idle_heads_off():
+                preds = model(batch["images"])
+            with torch.autocast(self.device.type, enabled=False):
+                out = self.loss(preds, batch)
+                for key, (fn, weight) in self.aux.items():
+                    out[key] = fn(batch, self.model.aggregator.patch_start_idx)
+                    out["objective"] = out["objective"] + weight * out[key]
+        return out
 
     def _next_plan(self, plan: BatchPlan) -> Optional[BatchPlan]:
         if plan.micro + 1 < self.config.optim.accum_steps:
