@@ -183,3 +183,37 @@ def test_max_frames_says_what_it_skips(scene_dir, tmp_path, capsys, caplog):
     assert code == 0, err
     assert json.loads((out / "summary.json").read_text())["input"]["frames"] == 2
     assert "skipping the last 2 frames" in caplog.text
+
+
+def test_reconstruct_on_the_device(scene_dir, tmp_path, capsys, device):
+    """``reconstruct --device <device>`` end to end: the files, the summary's device, finite depth; against a
+    CPU run of the same (seeded random) weights. On the CPU both runs are float32 and write the same depth
+    and cameras. On CUDA the command runs bf16 autocast (the heads stay float32); measured with CPU bf16
+    autocast on this scene: depth moves by 3.5e-6 relative L2, camera_from_world by 0.014 at most (entries
+    of magnitude <= 1.2), intrinsics not at all (the random-weights run fixes the field of view). Bounds:
+    depth 1e-3 relative L2, camera_from_world 0.1 absolute, intrinsics 1e-5 relative; MPS runs float32,
+    under the same bounds."""
+    runs = {}
+    for name, dev in (("cpu", "cpu"), ("dev", device.type)):
+        out = tmp_path / name
+        code, _, err = run(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), "--config", "tiny",
+                            "--resolution", str(RES), "--device", dev], capsys)
+        assert code == 0, err
+        runs[name] = out
+    ref, out = runs["cpu"], runs["dev"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert torch.device(summary["model"]["device"]).type == device.type
+    assert sorted(p.name for p in (out / "depth").glob("*.npy")) == sorted(p.name for p in (ref / "depth").glob("*.npy"))
+    a, b = read_cameras_json(ref / "cameras.json"), read_cameras_json(out / "cameras.json")
+    for f in sorted((ref / "depth").glob("*.npy")):
+        x, y = np.load(f), np.load(out / "depth" / f.name)
+        assert np.isfinite(y).all() and y.shape == x.shape, f.name
+        if device.type == "cpu":
+            np.testing.assert_array_equal(y, x)
+        else:
+            assert np.linalg.norm(y - x) / np.linalg.norm(x) <= 1e-3, f.name
+    if device.type == "cpu":
+        np.testing.assert_array_equal(b["camera_from_world"], a["camera_from_world"])
+    else:
+        np.testing.assert_allclose(b["camera_from_world"], a["camera_from_world"], rtol=0, atol=0.1)
+    np.testing.assert_allclose(b["intrinsics"], a["intrinsics"], rtol=1e-5)
