@@ -4,6 +4,11 @@ Tolerance: compiled kernels fuse and reorder reductions (LayerNorm, matmul, soft
 outputs equal eager ones to float32 rounding, not bitwise: atol 1e-5, rtol 1e-5 on tokens of magnitude
 ~1 (observed: max abs difference ~1e-6 on the tiny model).
 
+On CUDA / MPS (``pytest -m device``: the merged global block, fullgraph) the same tolerance: float32
+with TF32 off (inductor follows torch.backends.cuda.matmul.allow_tf32), and Triton's fused kernels reorder
+the same reductions; one block's tokens are O(1), so 1e-5 is ~100x float32's unit roundoff there and
+far below what a wrong merge, bias or RoPE would move (the block's output changes by > 1e-3).
+
 Whatever in the library stops a compile is marked ``xfail(strict=True)`` with its cause, so a fix shows
 up as an XPASS. Every test here is ``slow`` (inductor compiles C++; tens of seconds each on 2 cores).
 """
@@ -132,11 +137,11 @@ def test_lite_aggregator_deeper_than_the_recompile_limit_compiles_every_global_b
 
 
 # ------------------------------------------------------------------ one global block, fixed plan, fullgraph
-def _block_and_plan():
+def _block_and_plan(device="cpu"):
     """A tiny LiteVGGT's global block 0 with its input, positions and the plan of its first plan layer."""
     torch.manual_seed(0)
-    agg = litevggt.LiteVGGT(VGGTConfig.tiny(), merge=MergeConfig()).eval().aggregator
-    images = _images(0)
+    agg = litevggt.LiteVGGT(VGGTConfig.tiny(), merge=MergeConfig()).eval().aggregator.to(device)
+    images = _images(0).to(device)
     with torch.no_grad():
         tokens, pos, _ = agg.embed(images)  # [B*S, P, C], [B*S, P, 2]
         BS, P, C = tokens.shape
@@ -206,9 +211,11 @@ def test_vanilla_global_block_compiles_fullgraph():
     torch.testing.assert_close(out, ref, **TOL)
 
 
-def test_merged_global_block_compiles_fullgraph_with_a_traceable_rope():
-    """With RoPE rewritten as above, the merged layer has no graph break: nothing in merge/ stops it."""
-    blk, x, pos, plan = _block_and_plan()
+def test_merged_global_block_compiles_fullgraph_with_a_traceable_rope(device):
+    """With RoPE rewritten as above, the merged layer has no graph break: nothing in merge/ stops it.
+    On every device; the size-weighted variant uses the device's default bias form (``auto``: the extra
+    head channel on CUDA, the SDPA mask elsewhere)."""
+    blk, x, pos, plan = _block_and_plan(device)
 
     def fn(x: Tensor) -> Tensor:
         return merged_attention(blk.attn, blk.norm1(x), pos, plan, False, "mask")
@@ -219,8 +226,9 @@ def test_merged_global_block_compiles_fullgraph_with_a_traceable_rope():
         torch.testing.assert_close(fn(x), ref, **TOL)  # the stand-in rotates as RoPE does
         torch._dynamo.reset()
         out = torch.compile(fn, backend="inductor", fullgraph=True)(x)
-        sized = torch.compile(lambda x: merged_attention(blk.attn, blk.norm1(x), pos, plan, True, "mask"),
+        sized = torch.compile(lambda x: merged_attention(blk.attn, blk.norm1(x), pos, plan, True, "auto"),
                               backend="inductor", fullgraph=True)(x)
-        sized_ref = merged_attention(blk.attn, blk.norm1(x), pos, plan, True, "mask")
+        sized_ref = merged_attention(blk.attn, blk.norm1(x), pos, plan, True, "auto")
+    assert out.device.type == sized.device.type == device.type
     torch.testing.assert_close(out, ref, **TOL)
     torch.testing.assert_close(sized, sized_ref, **TOL)
