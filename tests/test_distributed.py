@@ -48,13 +48,13 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-12))
 
 
-def _compare(rank: int, world: int, names: list[str]) -> dict:
-    """One rank: every case, sharded vs single process."""
+def _compare(rank: int, world: int, names: list[str], device: torch.device | str = "cpu") -> dict:
+    """One rank: every case, sharded vs single process (on ``device``: the CPU with gloo, cuda:rank with NCCL)."""
     out = {}
     for name in names:
         merge, B, S, H, W = CASES[name]
-        model = _model(merge)
-        images = torch.rand(B, S, 3, H, W, generator=torch.Generator().manual_seed(1))
+        model = _model(merge).to(device)
+        images = torch.rand(B, S, 3, H, W, generator=torch.Generator().manual_seed(1)).to(device)
         s0, s1 = frame_range(S, rank, world)
         with torch.inference_mode():
             ref = model(images)
@@ -126,6 +126,53 @@ def test_three_ranks_equal_one_process():
         for name in ("lite", "vanilla"):
             assert all(v <= TOL for v in r[name]["rel"].values()), (rank, name, r[name]["rel"])
         assert all(r["lite"]["plans"].values())
+
+
+# Two GPUs (NCCL), float32 with TF32 off: GPU_TOL = 5e-5 relative, not the CPU's 1e-5. The sharded forward
+# runs GEMMs over fewer rows (another cuBLAS kernel and summation order) and sums the merged layers' partial
+# slot sums across ranks (NCCL all-reduce, its own order); float32's own error on these outputs is <= 2e-6
+# of their largest magnitude (see tests/test_lowmem.py), so two orders differ by <= 4e-6: 5e-5 leaves 10x.
+GPU_TOL = 5e-5
+_GPU_WORKER = """
+import json, sys
+import torch
+import torch.distributed as dist
+sys.path.insert(0, {tests!r})
+from litevggt.distributed import init_from_env
+import test_distributed as t
+torch.backends.cuda.matmul.allow_tf32 = False
+torch.backends.cudnn.allow_tf32 = False
+device, owns = init_from_env("cuda")
+rank, world = dist.get_rank(), dist.get_world_size()
+res = t._compare(rank, world, sorted(t.CASES), device)
+with open({out!r} + str(rank) + ".json", "w") as f:
+    json.dump(res, f)
+if owns:
+    dist.destroy_process_group()
+"""
+
+
+@pytest.mark.device
+@pytest.mark.skipif(torch.cuda.device_count() < 2,
+                    reason=f"needs 2 CUDA GPUs for the NCCL sharded forward ({torch.cuda.device_count()} here)")
+def test_two_gpus_equal_one_process(tmp_path):
+    """torchrun, 2 processes, NCCL, one GPU each: every case's sharded forward against one process on the
+    same GPU, and the merge plans equal."""
+    script = tmp_path / "worker.py"
+    script.write_text(_GPU_WORKER.format(tests=str(Path(__file__).resolve().parent), out=str(tmp_path / "rank")))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+                        str(script)], capture_output=True, text=True, env=env, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ranks = [json.loads((tmp_path / f"rank{i}.json").read_text()) for i in range(2)]
+    for rank, res in enumerate(ranks):
+        for name in CASES:
+            assert all(v <= GPU_TOL for v in res[name]["rel"].values()), (name, rank, res[name]["rel"])
+            if CASES[name][0] is not None:
+                assert res[name]["plans"] and all(res[name]["plans"].values()), (name, rank, res[name]["plans"])
+                assert res[name]["tokens"], (name, rank)
+    for name in CASES:
+        assert all(v <= GPU_TOL for v in ranks[0][name]["full_rel"].values()), (name, ranks[0][name]["full_rel"])
 
 
 def test_shard_counts():
