@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 from pathlib import Path
 
 import pytest
@@ -85,13 +86,22 @@ def _mps_available() -> bool:
     return mps is not None and mps.is_available()
 
 
+def _device_param(name: str, available: bool, reason: str):
+    """One case of the ``device`` fixture: skipped with ``reason`` where the device is missing, and skipped
+    where ``LITEVGGT_TEST_DEVICES`` (comma-separated, e.g. ``cuda``) is set and does not name it: the GPU
+    check leaves out the CPU cases on a GPU machine (CI has run them), to fit its time window."""
+    marks = [pytest.mark.skipif(not available, reason=reason)]
+    chosen = os.environ.get("LITEVGGT_TEST_DEVICES", "").strip()
+    if chosen and name not in {d.strip() for d in chosen.split(",")}:
+        marks.append(pytest.mark.skip(reason=f"{name} not in LITEVGGT_TEST_DEVICES={chosen}"))
+    return pytest.param(name, id=name, marks=marks)
+
+
 # CPU always; CUDA and MPS where this torch sees them, else SKIPPED with the reason (pytest -rs lists it).
 DEVICES = (
-    pytest.param("cpu", id="cpu"),
-    pytest.param("cuda", id="cuda", marks=pytest.mark.skipif(
-        not torch.cuda.is_available(), reason="needs a CUDA GPU (torch.cuda.is_available() is False)")),
-    pytest.param("mps", id="mps", marks=pytest.mark.skipif(
-        not _mps_available(), reason="needs Apple MPS (torch.backends.mps.is_available() is False)")),
+    _device_param("cpu", True, ""),
+    _device_param("cuda", torch.cuda.is_available(), "needs a CUDA GPU (torch.cuda.is_available() is False)"),
+    _device_param("mps", _mps_available(), "needs Apple MPS (torch.backends.mps.is_available() is False)"),
 )
 
 
