@@ -19,7 +19,7 @@ import pytest
 import litevggt.cli as cli
 from litevggt.cli import main
 
-from conftest import run_cli as run
+from conftest import optional_import, run_cli as run
 from litevggt.io import read_cameras_json, read_colmap_model
 
 RES = 140
@@ -70,8 +70,9 @@ def test_debug_and_quiet_accepted_after_the_subcommand(scene_dir, tmp_path, caps
     code, out, err = run(["reconstruct", str(scene_dir), "--out", str(tmp_path / "o"), *TINY, "--quiet"], capsys)
     assert code == 0, err
     assert out == ""
-    with pytest.raises(ValueError):  # --debug after the subcommand shows the traceback (re-raises)
-        main(["reconstruct", str(tmp_path / "missing"), "--out", str(tmp_path / "p"), "--debug"])
+    # --debug after the subcommand shows the traceback, and a usage error still exits 2 (it exited 1)
+    code, _, err = run(["reconstruct", str(tmp_path / "missing"), "--out", str(tmp_path / "p"), "--debug"], capsys)
+    assert code == 2 and "Traceback" in err and err.strip().splitlines()[-1].startswith("litevggt: error:"), err
 
 
 def test_non_json_config_is_named(scene_dir, tmp_path, capsys, no_inference):
@@ -350,7 +351,7 @@ def test_signal_mid_export_keeps_the_previous_state(sig, code, scene_dir, tmp_pa
 
 
 def test_pycolmap_reads_the_cli_model_with_the_photos_cameras(tmp_path, capsys):
-    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap (in the test extra) reads the COLMAP output back")
+    pycolmap = optional_import("pycolmap", "pycolmap (in the test extra) reads the COLMAP output back")
     d = _photos(tmp_path, (200, 150))
     out = tmp_path / "rec"
     assert run(["--quiet", "reconstruct", str(d), "--out", str(out), *TINY], capsys)[0] == 0

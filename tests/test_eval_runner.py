@@ -306,8 +306,18 @@ def test_exit_codes_are_shared_with_the_command_line(roots, tmp_path, capsys):
     assert capsys.readouterr().err.strip() == "p: error: [Errno 13] Permission denied: '/x/y'"
     assert exit_code(RuntimeError("boom"), "p") == 1
     assert "unexpected failure: RuntimeError: boom" in capsys.readouterr().err
-    with pytest.raises(RuntimeError):
-        exit_code(RuntimeError("boom"), "p", debug=True)
+    # --debug: the traceback first, then the same line and the same exit code (not 1 for a usage error)
+    def raised(exc):
+        try:
+            raise exc
+        except Exception as e:
+            return e
+    assert exit_code(raised(RuntimeError("boom")), "p", debug=True) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("p: unexpected failure: RuntimeError: boom")
+    assert exit_code(raised(UsageError("bad flag")), "p", debug=True) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1] == "p: error: bad flag"
     # the eval command maps the same way: a bad --config is a usage error naming the flag
     assert main(_common(tmp_path / "o", roots / "scannet", "scannet") + ["--config", str(tmp_path / "none.json")]) == 2
     err = capsys.readouterr().err

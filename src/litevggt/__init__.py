@@ -1,22 +1,63 @@
-"""litevggt: a fast, checkpoint-compatible VGGT with geometry-aware cached token merging."""
+"""litevggt: a fast, checkpoint-compatible VGGT with geometry-aware cached token merging.
 
-from .checkpoint import CheckpointError
-from .config import CameraHeadConfig, DinoConfig, DPTConfig, TrackHeadConfig, VGGTConfig
-from .models.aggregator import Aggregator
-from .models.vggt import VGGT, autocast_for
-from .merge import MergeConfig
-from .quant import apply_fp8, available_backends, remove_fp8
-from .merge.patch import is_patched, merging_disabled, patch, set_merge_config, unpatch
-from .merge.plan import ForwardStats
-from .lite import LiteAggregator, LiteVGGT
-from .builder import load
-from .lowmem import LowMemoryConfig
+The public names below are imported on first use (PEP 562), so ``import litevggt`` -- and the
+``litevggt`` command line, which must answer Ctrl-C and ``--help`` at once -- does not import torch
+until something needs it. ``from litevggt import VGGT`` and ``litevggt.VGGT`` work as usual, and so
+does attribute access to the subpackages (``litevggt.merge.METHODS``).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "VGGT", "VGGTConfig", "DinoConfig", "CameraHeadConfig", "DPTConfig", "TrackHeadConfig", "Aggregator",
-    "CheckpointError", "autocast_for", "__version__", "MergeConfig", "LiteAggregator", "LiteVGGT", "ForwardStats", "load",
-    "apply_fp8", "available_backends", "remove_fp8", "patch", "unpatch", "merging_disabled", "is_patched", "set_merge_config",
-    "LowMemoryConfig",
-]
+# public name -> the module that defines it
+_EXPORTS = {
+    "CheckpointError": ".checkpoint",
+    "CameraHeadConfig": ".config", "DinoConfig": ".config", "DPTConfig": ".config", "TrackHeadConfig": ".config",
+    "VGGTConfig": ".config",
+    "Aggregator": ".models.aggregator",
+    "VGGT": ".models.vggt", "autocast_for": ".models.vggt",
+    "MergeConfig": ".merge",
+    "apply_fp8": ".quant", "available_backends": ".quant", "remove_fp8": ".quant",
+    "is_patched": ".merge.patch", "merging_disabled": ".merge.patch", "patch": ".merge.patch",
+    "set_merge_config": ".merge.patch", "unpatch": ".merge.patch",
+    "ForwardStats": ".merge.plan",
+    "LiteAggregator": ".lite", "LiteVGGT": ".lite",
+    "load": ".builder",
+    "LowMemoryConfig": ".lowmem",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs
+    from .builder import load
+    from .checkpoint import CheckpointError
+    from .config import CameraHeadConfig, DinoConfig, DPTConfig, TrackHeadConfig, VGGTConfig
+    from .lite import LiteAggregator, LiteVGGT
+    from .lowmem import LowMemoryConfig
+    from .merge import MergeConfig
+    from .merge.patch import is_patched, merging_disabled, patch, set_merge_config, unpatch
+    from .merge.plan import ForwardStats
+    from .models.aggregator import Aggregator
+    from .models.vggt import VGGT, autocast_for
+    from .quant import apply_fp8, available_backends, remove_fp8
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+        globals()[name] = value  # later lookups skip this function
+        return value
+    try:  # a subpackage or module: litevggt.merge, litevggt.io, ...
+        return importlib.import_module(f".{name}", __name__)
+    except ModuleNotFoundError as e:
+        if e.name != f"{__name__}.{name}":
+            raise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -448,7 +448,9 @@ def plot_results(record: dict, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="litevggt bench", description="Speed and memory of VGGT, VGGT*, naive merging, "
+    from .runtime import OneLineParser
+
+    ap = OneLineParser(prog="litevggt bench", description="Speed and memory of VGGT, VGGT*, naive merging, "
                                  "GA merging with and without the plan cache, and FP8, side by side.")
     ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
     ap.add_argument("--frames", type=int, nargs="+")

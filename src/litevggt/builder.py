@@ -55,12 +55,15 @@ def load(source: Any, *, merge: MergeConfig | None = None, config: VGGTConfig | 
     if isinstance(source, nn.Module):
         model = _from_module(cls, source, config, kwargs)
     else:
-        from .checkpoint import load_into, resolve_source
+        from .checkpoint import check_checkpoint, load_into, read_checkpoint
 
-        if isinstance(source, (str, os.PathLike)):
-            resolve_source(source)  # a missing file is reported before a (possibly 1B) model is built
+        # read and check first (keys, shapes, finiteness, against the architecture on the meta device): a
+        # missing, unreadable or mismatched checkpoint is reported before a (possibly 1B) model is built
+        raw = read_checkpoint(source, map_location=map_location)
+        with torch.device("meta"):
+            check_checkpoint(cls(config, **kwargs), raw, strict=strict)
         model = cls(config, **kwargs)
-        load_into(model, source, strict=strict, map_location=map_location)
+        load_into(model, raw, strict=strict, map_location=map_location)
     return _finish(model, device, fp8)
 
 

@@ -316,6 +316,20 @@ def check_compatible(model: nn.Module, sd: Mapping[str, Tensor], strict: bool = 
     return missing, unexpected
 
 
+def check_checkpoint(model: nn.Module, raw: Mapping[str, Any], strict: bool = True
+                     ) -> tuple[dict[str, Tensor], FilterReport, list[str], list[str]]:
+    """Every check :func:`load_into` makes, without loading: ``(state dict, report, missing, unexpected)``.
+
+    ``model`` may live on the meta device, so that a checkpoint is checked against an architecture
+    before a (possibly 1B-parameter) model is built.
+    """
+    sd, report = filter_checkpoint(raw)
+    sd, report.dropped_heads = drop_disabled_heads(model, sd)
+    missing, unexpected = check_compatible(model, sd, strict=strict)
+    check_finite(sd)
+    return sd, report, missing, unexpected
+
+
 def load_into(model: nn.Module, source: str | os.PathLike | Mapping[str, Any], strict: bool = True,
               map_location: str | torch.device = "cpu") -> FilterReport:
     """Read, filter, check, then load. The model is untouched if any check fails.
@@ -324,12 +338,10 @@ def load_into(model: nn.Module, source: str | os.PathLike | Mapping[str, Any], s
     (:func:`drop_disabled_heads`: checked against the full architecture, then dropped); keys, shapes and
     dtypes (:func:`check_compatible`); finiteness of every weight (:func:`check_finite`).
     """
-    sd, report = filter_checkpoint(read_checkpoint(source, map_location=map_location))
+    sd, report, missing, unexpected = check_checkpoint(model, read_checkpoint(source, map_location=map_location),
+                                                       strict=strict)
     for note in report.notes():
         logger.info("checkpoint: %s", note)
-    sd, report.dropped_heads = drop_disabled_heads(model, sd)
-    missing, unexpected = check_compatible(model, sd, strict=strict)
-    check_finite(sd)
     if missing:
         logger.warning("checkpoint: %d missing keys keep their initial values: %s", len(missing), _sample(missing))
     if unexpected:

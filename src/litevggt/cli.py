@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
 import logging
 import os
+import secrets
 import shutil
 import signal
+import stat
 import sys
 import tempfile
 import time
@@ -20,7 +23,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
-from .runtime import available_memory, exit_code, load_config, pick_device
+from .runtime import SIGNAL_EXIT_CODES as EXIT_SIGNAL
+from .runtime import Interrupted, OneLineParser, available_memory, exit_code, load_config, pick_device
 
 logger = logging.getLogger("litevggt")
 
@@ -30,14 +34,6 @@ DEFAULT_CKPT = "facebook/VGGT-1B"
 
 class UserError(Exception):
     """A mistake in the command line or its inputs: reported in one line with exit code 2."""
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM arrived; raised from the signal handler so that every ``finally`` runs."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
 
 
 @dataclass
@@ -59,6 +55,13 @@ def _int_at_least(low: int):
             raise argparse.ArgumentTypeError(f"must be >= {low}; got {v}")
         return v
     return parse
+
+
+def _port(text: str) -> int:
+    v = _int_at_least(0)(text)
+    if v > 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number from 0 to 65535; got {v}")
+    return v
 
 
 def _percentile(text: str) -> float:
@@ -187,49 +190,84 @@ class ResultDir:
     leaves the previous state untouched, and ``--overwrite`` replaces the previous result set as a
     whole (no stale frames, no ``*.tmp-*`` files of interrupted runs). A non-empty folder that is
     not a litevggt result (no ``summary.json`` of ours) is never replaced.
+
+    - A symbolic link as ``--out`` names its target: the target folder's content is replaced, the
+      link stays as it was (a dangling link is refused).
+    - The new folder gets the mode of the folder it replaces (a new one: the umask's default).
+    - The current folder, a folder above it and a mount point cannot be swapped and are refused by name;
+      so is an ``--out`` that holds anything the user named (see :meth:`check_inputs`).
     """
 
     def __init__(self, out: Path, overwrite: bool) -> None:
-        self.out = out
+        self.out = out  # as the user wrote it, for messages
         self.staging: Path | None = None
         self.staging_name: str | None = None  # kept after abort, to translate error messages
         self.committed = False
-        if out.exists() and not out.is_dir():
+        if out.is_symlink():
+            target = out.resolve()
+            if not target.exists():
+                raise UserError(f"--out {str(out)!r} is a symbolic link to {str(target)!r}, which does not exist")
+        elif out.exists() and not out.is_dir():
             raise UserError(f"--out {str(out)!r} exists and is not a folder")
-        self.had_previous = out.is_dir() and any(out.iterdir())
+        self.path = out.resolve()  # what a commit replaces: the real folder (a link's target)
+        if not self.path.is_dir() and self.path.exists():
+            raise UserError(f"--out {str(out)!r} points to {str(self.path)!r}, which is not a folder")
+        cwd = Path.cwd().resolve()
+        if self.path == cwd or self.path in cwd.parents:
+            raise UserError(f"--out {str(out)!r} is the current folder{'' if self.path == cwd else ' or one above it'}; "
+                            "a result folder is replaced as a whole, so choose a new folder (e.g. --out result)")
+        if self.path.is_dir() and os.path.ismount(self.path):
+            raise UserError(f"--out {str(out)!r} is a mount point, which cannot be replaced as a whole; choose a "
+                            "folder inside it")
+        self.had_previous = self.path.is_dir() and any(self.path.iterdir())
         if self.had_previous and not overwrite:
             raise UserError(f"output folder {str(out)!r} is not empty; pass --overwrite to replace its results")
-        if self.had_previous and not _is_litevggt_result(out):
+        if self.had_previous and not _is_litevggt_result(self.path):
             raise UserError(f"output folder {str(out)!r} holds files that are not a litevggt result (no {RESULT_MARKER} "
                             "written by litevggt); --overwrite replaces only earlier results: pick another --out")
 
-    def check_inputs(self, paths: Sequence[Path]) -> None:
-        """Refuse an --out that holds the input images (the swap would remove them)."""
-        out = self.out.resolve()
+    def check_inputs(self, paths: Sequence[Path | str | None], what: str = "the input") -> None:
+        """Refuse the run if any of ``paths`` is --out or lies in it (a commit would remove it).
+
+        Called before inference with every path the user named: INPUT itself, each file it lists,
+        --ckpt and --config when they are files or folders. Paths are compared after resolving
+        symbolic links, so a link into --out is caught as well.
+        """
         for p in paths:
-            if out == p.resolve().parent or out in p.resolve().parents:
-                raise UserError(f"--out {str(self.out)!r} contains the input image {str(p)!r}; choose a folder "
-                                "outside the inputs")
+            if p is None:
+                continue
+            p = Path(p)
+            if not p.exists() and not p.is_symlink():
+                continue  # not a path (a preset name, a hub id): nothing a commit could remove
+            real = p.resolve()
+            if real == self.path or self.path in real.parents:
+                raise UserError(f"--out {str(self.out)!r} contains {what} {str(p)!r}, which replacing the results "
+                                "would delete; choose a folder outside the inputs")
 
     def prepare(self, need_bytes: int) -> None:
         """Create the staging folder, probe that the results can be written and swapped in, check free space."""
-        parent = self.out.absolute().parent
+        parent = self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
-            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.litevggt-new-", dir=parent))
+            self.staging = _make_sibling(self.path, "new")
             self.staging_name = str(self.staging)
+            if self.path.is_dir():  # keep the replaced folder's permissions (a new one keeps the umask default)
+                os.chmod(self.staging, stat.S_IMODE(self.path.stat().st_mode))
             probe = self.staging / ".probe"
             probe.write_bytes(b"0" * 4096)
             probe.unlink()
-            if self.out.exists():  # an immutable or foreign-owned folder cannot be swapped: find out now
+            if self.path.exists():  # an immutable or foreign-owned folder cannot be swapped: find out now
                 moved = self.staging.with_name(self.staging.name.replace("-new-", "-probe-"))
                 with _signals_blocked():
-                    os.rename(self.out, moved)
-                    os.rename(moved, self.out)
+                    os.rename(self.path, moved)
+                    os.rename(moved, self.path)
         except OSError as e:
             self.abort()
             where = e.filename or self.out
-            raise UserError(f"cannot write the results to --out {str(self.out)!r}: {e.strerror or e} ({where})") from e
+            why = e.strerror or str(e)
+            if e.errno == errno.EBUSY:
+                why = "the folder is in use (a mount point or another process's working folder) and cannot be replaced"
+            raise UserError(f"cannot write the results to --out {str(self.out)!r}: {why} ({where})") from e
         free = shutil.disk_usage(self.staging).free
         if need_bytes > free:
             self.abort()
@@ -240,17 +278,18 @@ class ResultDir:
         assert self.staging is not None
         backup = self.staging.with_name(self.staging.name.replace("-new-", "-old-"))
         with _signals_blocked():
-            if self.out.exists():
-                os.rename(self.out, backup)
-            os.rename(self.staging, self.out)
+            if self.path.exists():
+                os.rename(self.path, backup)
+            os.rename(self.staging, self.path)
             self.committed = True
         self.staging = None
-        shutil.rmtree(backup, ignore_errors=True)
+        if backup.exists():
+            _remove_tree(backup, "the previous results")
 
     def abort(self) -> None:
         if self.staging is not None:
-            shutil.rmtree(self.staging, ignore_errors=True)
-            self.staging = None
+            staging, self.staging = self.staging, None
+            _remove_tree(staging, "an unfinished result folder")
 
     def state(self) -> str:
         if self.committed:
@@ -258,6 +297,27 @@ class ResultDir:
         if self.had_previous:
             return f"{str(self.out)!r} still holds the previous results, unchanged"
         return f"nothing was written to {str(self.out)!r}"
+
+
+def _make_sibling(path: Path, kind: str) -> Path:
+    """A new empty folder ``.NAME.litevggt-KIND-XXXXXXXX`` next to ``path``, created with the umask's mode
+    (``tempfile.mkdtemp`` would make it 0700, narrowing the result folder's permissions)."""
+    for _ in range(100):
+        cand = path.with_name(f".{path.name}.litevggt-{kind}-{secrets.token_hex(4)}")
+        try:
+            os.mkdir(cand, 0o777)
+            return cand
+        except FileExistsError:
+            continue
+    raise FileExistsError(errno.EEXIST, f"no free name for a {kind} folder next to {path}")
+
+
+def _remove_tree(path: Path, what: str) -> None:
+    """Remove a folder of ours; a failure is reported (with the folder's name), never silently left behind."""
+    try:
+        shutil.rmtree(path)
+    except OSError as e:
+        logger.warning("could not remove %s at %s (%s); remove it by hand", what, path, e.strerror or e)
 
 
 @contextlib.contextmanager
@@ -308,6 +368,10 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
         par.results(lambda: ResultDir(Path(args.out), args.overwrite))
     ckpt, cfg = resolve_model(args)
     have_ckpt = ckpt is not None
+    # nothing the user named may lie in what a commit replaces (checked again for the listed images below)
+    results.check_inputs([args.input], "INPUT")
+    results.check_inputs([args.ckpt], "the --ckpt")
+    results.check_inputs([args.config], "the --config")
     args.resolution = args.resolution or cfg.img_size
     if args.no_points_head:
         cfg = cfg.replace(enable_point=False)
@@ -323,7 +387,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     with tempfile.TemporaryDirectory(prefix="litevggt-") as tmp:
         # 2. inputs: names and count, and the first image's size
         plan = plan_frames(args.input, args.stride, args.max_frames)
-        results.check_inputs(plan.paths)
+        results.check_inputs(plan.paths, "the input image")
         S = plan.count
         if plan.first_hw is not None and S:
             H, W = (args.resolution, args.resolution) if args.pad_mixed else processed_hw(plan.first_hw, args.resolution)
@@ -766,11 +830,9 @@ def describe_checkpoint(source: str, config: str | None = None, no_points_head: 
 def view(args: argparse.Namespace) -> int:
     """``litevggt view DIR``: serve the folder until Ctrl-C (see :mod:`litevggt.viewer`)."""
     try:
-        from .viewer import NotAResult, serve
+        from .viewer import NotAResult, ServeError, serve
         viewer = serve(args.dir, host=args.host, port=args.port, max_points=args.max_points)
-    except ImportError as e:
-        raise UserError(str(e)) from e
-    except NotAResult as e:
+    except (ImportError, NotAResult, ServeError) as e:
         raise UserError(str(e)) from e
     print(f"litevggt view: serving {args.dir} at {viewer.url} (Ctrl-C to stop)", flush=True)
     try:
@@ -788,6 +850,8 @@ def info(args: argparse.Namespace) -> dict:
     except CheckpointError as e:
         raise UserError(str(e)) from e
     print(json.dumps(res, indent=1))
+    if not res["reconstruct"]["accepted"]:  # a check command: its exit code is the verdict
+        print(f"litevggt info: reconstruct would refuse {args.ckpt!r}: {res['reconstruct']['reason']}", file=sys.stderr)
     return res
 
 
@@ -795,11 +859,11 @@ def info(args: argparse.Namespace) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     # --verbose/--quiet/--debug are accepted before and after the subcommand (SUPPRESS keeps the
     # subcommand's parser from resetting a flag given before it).
-    glob = argparse.ArgumentParser(add_help=False)
+    glob = OneLineParser(add_help=False)
     glob.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
     glob.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress output")
     glob.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
-    ap = argparse.ArgumentParser(prog="litevggt", parents=[glob],
+    ap = OneLineParser(prog="litevggt", parents=[glob],
                                  description="Fast VGGT reconstruction with LiteVGGT token merging.")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -859,7 +923,8 @@ def build_parser() -> argparse.ArgumentParser:
     for a in d._actions:
         if a.dest == "out":
             a.required = False
-    i = sub.add_parser("info", help="describe a checkpoint and say whether reconstruct accepts it", parents=[glob])
+    i = sub.add_parser("info", help="describe a checkpoint and say whether reconstruct accepts it (exit code 0 if "
+                       "it does, 1 if not)", parents=[glob])
     i.add_argument("ckpt")
     i.add_argument("--config", help="check against this architecture instead of the presets")
     i.add_argument("--no-points-head", action="store_true", help="check as `reconstruct --no-points-head` would")
@@ -867,15 +932,12 @@ def build_parser() -> argparse.ArgumentParser:
                        parents=[glob])
     v.add_argument("dir", help="an output folder of litevggt reconstruct")
     v.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1; 0.0.0.0 for other machines)")
-    v.add_argument("--port", type=_int_at_least(0), default=8080, help="port (8080; the next free one if taken)")
+    v.add_argument("--port", type=_port, default=8080, help="port (8080; the next free one if taken)")
     v.add_argument("--max-points", type=_int_at_least(1), default=300_000, help="points sent to the browser (300000)")
     sub.add_parser("bench", help="speed/memory benchmark (see litevggt bench --help)", add_help=False)
     sub.add_parser("eval", help="the paper's evaluations on a dataset folder (see litevggt eval --help)", add_help=False)
     sub.add_parser("train", help="fine-tune or train with merging active (see litevggt train --help)", add_help=False)
     return ap
-
-
-EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
 def _raise_interrupted(signum: int, frame: Any) -> None:
@@ -899,6 +961,15 @@ def _signal_handlers():
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``litevggt ...``; returns the exit code. Ctrl-C at any moment (also while torch is being imported,
+    before a command's own handlers are in place) ends it with one line and exit code 130."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as e:
+        return exit_code(e, "litevggt", interrupted="nothing was written")
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "bench":
         from .bench import main as bench_main
@@ -927,9 +998,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 s = demo(args, ctx)
             elif args.command == "view":
                 return view(args)
-            else:
-                info(args)
-                return 0
+            else:  # 0: reconstruct accepts the checkpoint; 1: it would refuse it; 2: unreadable or bad usage
+                return 0 if info(args)["reconstruct"]["accepted"] else 1
         if not args.quiet and (ctx.parallel is None or ctx.parallel.is_main):
             t = s["timing_s"]
             print(f"wrote {args.out}: {s['input']['frames']} frames, inference {t['inference_s']:.2f}s, "

@@ -6,14 +6,16 @@ model code are imported inside the functions: importing this module is cheap.
 
 Exit codes (:func:`exit_code`): 0 success, 2 a mistake in the command line or its inputs (one line, no
 traceback), 1 any other failure, 130 interrupted by Ctrl-C (SIGINT), 143 terminated by SIGTERM (raised as
-:class:`litevggt.cli.Interrupted` by the command line's signal handler).
+:class:`Interrupted` by the command line's signal handler).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import signal
 import sys
+import traceback
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Optional, Tuple, Type
 
@@ -22,8 +24,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from .config import VGGTConfig
 
-__all__ = ["UsageError", "USAGE_ERRORS", "SIGNAL_EXIT_CODES", "CONFIG_PRESETS", "load_config", "pick_device",
-           "available_memory", "exit_code"]
+__all__ = ["UsageError", "USAGE_ERRORS", "SIGNAL_EXIT_CODES", "Interrupted", "CONFIG_PRESETS", "OneLineParser", "load_config",
+           "pick_device", "available_memory", "exit_code"]
 
 CONFIG_PRESETS = ("vggt-1b", "tiny", "micro")
 
@@ -32,11 +34,30 @@ class UsageError(ValueError):
     """A mistake in the command line or its inputs: reported in one line with exit code 2."""
 
 
-#: Exit codes of the signals the command line turns into :class:`litevggt.cli.Interrupted`.
+#: Exit codes of the signals the command line turns into :class:`Interrupted`.
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived; raised from a command line's signal handler so that every ``finally`` runs."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 #: Exceptions that mean "the command line or its inputs are wrong": exit code 2, one line.
 USAGE_ERRORS: Tuple[Type[BaseException], ...] = (ValueError, TypeError, FileNotFoundError, ImportError, OSError)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr with a hint to ``--help``, exit code 2.
+
+    argparse's default prints the whole usage block (two dozen lines for ``reconstruct``) before the
+    message. Subparsers made with ``add_subparsers`` are of the same class.
+    """
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
 def load_config(spec: Optional[str], have_ckpt: bool) -> "VGGTConfig":
@@ -120,7 +141,7 @@ def exit_code(exc: BaseException, prog: str, *, debug: bool = False, usage: Tupl
 
     Call it from the command's ``except (KeyboardInterrupt, Exception) as e:`` clause:
 
-    - ``KeyboardInterrupt`` (Ctrl-C): 130; :class:`litevggt.cli.Interrupted` carries the signal that
+    - ``KeyboardInterrupt`` (Ctrl-C): 130; :class:`Interrupted` carries the signal that
       raised it: 130 for SIGINT, 143 for SIGTERM. ``"<prog>: interrupted by SIGINT; <interrupted>"``.
     - :data:`USAGE_ERRORS` and ``usage``: 2, ``"<prog>: error: <message>"`` (an ``OSError``'s file name
       is appended when the message lacks it).
@@ -130,20 +151,18 @@ def exit_code(exc: BaseException, prog: str, *, debug: bool = False, usage: Tupl
     Args:
         exc: the exception.
         prog: the command's name, which starts the line.
-        debug: re-raise errors (not interruptions) instead, for their traceback.
+        debug: print the error's traceback (not an interruption's) before the line; the exit code is the same.
         usage: more exception types that mean a usage error (e.g. the command's own).
         interrupted: what an interruption leaves behind (e.g. which results are complete).
         explain: ``(exc, message) -> message`` for a usage error, to add what only the command knows.
     """
     if isinstance(exc, KeyboardInterrupt):
-        from .cli import Interrupted  # lazily: the command line's signal handler raises it
-
         signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
         note = f"; {interrupted}" if interrupted else ""
         print(f"{prog}: interrupted by {signal.Signals(signum).name}{note}", file=sys.stderr)
         return SIGNAL_EXIT_CODES.get(signum, 130)
-    if debug:
-        raise exc
+    if debug:  # the traceback first; the one line and the exit code stay what they are without --debug
+        traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
     if isinstance(exc, USAGE_ERRORS + tuple(usage)):
         msg = str(exc)
         if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in msg:

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,11 +30,68 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ViewerData", "Viewer", "load_result", "serve", "require_viser", "NotAResult"]
+__all__ = ["ViewerData", "Viewer", "load_result", "serve", "require_viser", "NotAResult", "ServeError",
+           "check_address"]
+
+#: Seconds to wait for the server to listen before giving up (it normally takes well under one).
+START_TIMEOUT_S = 20.0
 
 
 class NotAResult(ValueError):
     """The folder is not an output folder of ``litevggt reconstruct``."""
+
+
+class ServeError(ValueError):
+    """The viewer cannot serve on the requested host and port."""
+
+
+def check_address(host: str, port: int) -> None:
+    """Refuse, with the reason, a port outside 0-65535 or a host that is not an address of this machine.
+
+    viser itself would fail on either in its server thread and never become ready (it tries the next
+    1000 ports, catching each error): checked here first, so a mistake ends the command at once.
+    """
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ServeError(f"--port must be an integer from 0 to 65535; got {port!r}")
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ServeError(f"--host {host!r} is not a valid host name or address ({e})") from e
+    errors = []
+    for family, kind, proto, _, addr in infos:
+        try:
+            with socket.socket(family, kind, proto) as sock:
+                sock.bind((addr[0], 0, *addr[2:]))  # any free port: only the address is checked here
+            return
+        except OSError as e:
+            errors.append(f"{addr[0]}: {e.strerror or e}")
+    raise ServeError(f"--host {host!r} is not an address of this machine ({'; '.join(errors)}); use 127.0.0.1, "
+                     "0.0.0.0 (every interface) or one of this machine's addresses")
+
+
+def _start_server(viser: Any, host: str, port: int, timeout_s: float = START_TIMEOUT_S) -> Any:
+    """``viser.ViserServer(host, port)``, or ServeError when it is not listening within ``timeout_s``.
+
+    viser's constructor waits for its server thread without a timeout; a server that fails to bind
+    would block forever, so it is constructed in a daemon thread here.
+    """
+    box: dict = {}
+
+    def build() -> None:
+        try:
+            box["server"] = viser.ViserServer(host=host, port=port, verbose=False)
+        except BaseException as e:  # reported by the caller
+            box["error"] = e
+
+    t = threading.Thread(target=build, name="litevggt-viewer-start", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if "server" in box:
+        return box["server"]
+    if "error" in box:
+        raise ServeError(f"cannot serve on {host}:{port}: {type(box['error']).__name__}: {box['error']}") from box["error"]
+    raise ServeError(f"cannot serve on {host}:{port}: the server did not start listening within {timeout_s:.0f} s "
+                     f"(ports {port} and above taken or not allowed?)")
 
 
 def require_viser():
@@ -137,7 +196,8 @@ class Viewer:
         import viser.transforms as vtf
 
         self.data = data
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        check_address(host, port)
+        self.server = _start_server(viser, host, port)
         self.url = f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1') else host}:{self.server.get_port()}"
         s, d = self.server, data
         s.scene.set_up_direction("-y")
@@ -212,6 +272,11 @@ class Viewer:
 
 
 def serve(folder, host: str = "127.0.0.1", port: int = 8080, max_points: int = 300_000) -> Viewer:
-    """Load ``folder`` (:func:`load_result`) and start serving it; returns the running :class:`Viewer`."""
+    """Load ``folder`` (:func:`load_result`) and start serving it; returns the running :class:`Viewer`.
+
+    Raises ServeError (a ValueError) for a port outside 0-65535, a host that is not this machine's, or a
+    server that does not start listening within :data:`START_TIMEOUT_S` seconds.
+    """
     require_viser()
+    check_address(host, port)
     return Viewer(load_result(folder, max_points=max_points), host=host, port=port)

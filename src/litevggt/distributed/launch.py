@@ -13,6 +13,7 @@ import logging
 import os
 import tempfile
 import sys
+import traceback
 import threading
 from datetime import timedelta
 from pathlib import Path
@@ -185,8 +186,8 @@ class ParallelRun:
         code, line = self.exit_code(exc, **{**exit_kw, "debug": False})
         if self.report(exc, code, line):
             print(line, file=sys.stderr)
-        if exit_kw.get("debug") and not isinstance(exc, KeyboardInterrupt):
-            raise exc
+        if exit_kw.get("debug") and not isinstance(exc, KeyboardInterrupt):  # the traceback; the same exit code
+            traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
         return code
 
     def checkpoint(self, payload: Any = None) -> list[Any]:
@@ -250,7 +251,7 @@ class NoResults:
     def __init__(self, rank: int) -> None:
         self.rank = rank
 
-    def check_inputs(self, paths: Any) -> None:
+    def check_inputs(self, paths: Any, what: str = "the input") -> None:
         pass
 
     def prepare(self, need_bytes: int) -> None:

@@ -58,7 +58,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..io import atomic_write, atomic_write_json
-from ..runtime import exit_code, load_config, pick_device
+from ..runtime import OneLineParser, exit_code, load_config, pick_device
 from . import metrics as M
 from .datasets import (EvalDataset, EvalScene, depth_to_model_grid, intrinsics_to_model_grid, load_scene_images,
                        open_dataset)
@@ -646,7 +646,7 @@ def compare_methods(dataset: str, root: str, out: str, methods: Sequence[str] = 
 # command line
 # ------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="litevggt eval",
         description="Evaluate VGGT / LiteVGGT on a benchmark with the paper's protocols; resumable.",
         epilog="Datasets and the folder layouts they expect: see litevggt.eval.datasets.LAYOUTS.")

@@ -21,6 +21,9 @@ import threading
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
+from ..runtime import SIGNAL_EXIT_CODES as EXIT_SIGNAL
+from ..runtime import Interrupted, OneLineParser
+
 __all__ = ["main", "build_parser"]
 
 logger = logging.getLogger("litevggt")
@@ -37,7 +40,7 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="litevggt train",
         description="Fine-tune (or train) VGGT with LiteVGGT token merging active. Presets: configs/finetune-paper.json "
                     "(the paper's recipe), configs/train-tiny.json (a tiny model on synthetic scenes, seconds on a CPU).")
@@ -61,8 +64,6 @@ class _Signals:
         self.received: Optional[int] = None
 
     def handler(self, signum: int, frame: Any) -> None:
-        from ..cli import Interrupted
-
         if self.trainer is None or self.received is not None:
             raise Interrupted(signum)
         self.received = signum
@@ -106,7 +107,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     import torch
 
     from ..checkpoint import CheckpointError
-    from ..cli import EXIT_SIGNAL
     from . import distributed
     from .config import TrainConfig
     from .trainer import Trainer, TrainingDiverged
