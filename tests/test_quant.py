@@ -38,6 +38,7 @@ from litevggt.quant import (
 )
 from litevggt.quant import te as te_backend
 from litevggt.quant.base import ORIGINAL_ATTR
+from conftest import needs_float64
 
 KEYS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 U = 2.0 ** -4
@@ -613,6 +614,7 @@ def test_emulate_backend_on_the_device_equals_float64_emulation_per_layer(model,
     is float32 accumulation over K <= 256: measured <= 1e-6 on the CPU (asserted there, as in
     test_layer_tolerance_...); off the CPU (TF32 off) 1e-5, 100x the float32 accumulation error of such
     sums, still 1000x below any wrong FP8 path (>= 3.3e-2, see LAYER_TOL)."""
+    needs_float64(device)  # the reference emulation runs in float64
     model, images = model.to(device), images.to(device)
     assert apply_fp8(model, "emulate") == "emulate"
     rels = layerwise_vs_emulate(model, images)
