@@ -30,6 +30,13 @@ def optional_import(name: str, why: str):
         pytest.skip(f"{name} cannot be imported ({why}): {type(e).__name__}: {e}", allow_module_level=True)
 
 
+@pytest.fixture
+def needs_scipy():
+    """For tests whose code runs litevggt.eval's point-cloud metrics (scipy's cKDTree; scipy is in the
+    test and eval extras): skipped with the reason where scipy cannot be imported."""
+    optional_import("scipy.spatial", "litevggt.eval's point-cloud metrics use scipy's cKDTree")
+
+
 def load_case(name: str) -> tuple[dict, dict, dict]:
     return (load_file(str(DATA / f"case_{name}_inputs.safetensors")),
             load_file(str(DATA / f"case_{name}_aggregator.safetensors")),

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli as run
+from conftest import optional_import, run_cli as run
 from litevggt.ba import (BAOptions, HeadTracker, Tracks, detect_keypoints, patch_ncc, query_frames, refine_cameras,
                          reprojection_errors, track_opencv, triangulate)
 from litevggt.data.synthetic import render_scene, write_image_folder
 from litevggt.eval import metrics as M
 from litevggt.io import read_cameras_json
 
-pycolmap = pytest.importorskip("pycolmap", reason="bundle adjustment needs pycolmap: pip install 'litevggt[ba]' "
-                               "(the test extra installs it)")
+pycolmap = optional_import("pycolmap", "bundle adjustment needs pycolmap: pip install 'litevggt[ba]'; "
+                                        "the test extra installs it")
 
 
 def _cam_errors(E, gt):

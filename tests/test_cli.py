@@ -10,7 +10,7 @@ import pytest
 import torch
 
 
-from conftest import run_cli as run
+from conftest import optional_import, run_cli as run
 from litevggt.io import read_cameras_json, read_colmap_model, read_ply
 
 RES = 140  # small width (multiple of 14) so the tiny model runs in a second
@@ -32,7 +32,7 @@ def test_reconstruct_writes_all_outputs(scene_dir, tmp_path, capsys):
     assert png.dtype == np.uint16
     pts, cols = read_ply(out / "points.ply")
     assert pts.shape[1] == 3 and cols.shape == pts.shape and len(pts) > 0
-    plyfile = pytest.importorskip("plyfile", reason="plyfile cross-check of the PLY writer")
+    plyfile = optional_import("plyfile", "plyfile cross-check of the PLY writer")
     v = plyfile.PlyData.read(str(out / "points.ply"))["vertex"]
     np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), pts)
     cams = read_cameras_json(out / "cameras.json")

@@ -204,6 +204,7 @@ def test_float64_and_requires_grad_images(tiny_model):
         tiny_model(g)
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_eval_loads_a_full_checkpoint(tmp_path, full_sd):
     from litevggt.data.layouts import write_scannet
     from litevggt.data.synthetic import render_scene

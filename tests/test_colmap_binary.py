@@ -24,6 +24,7 @@ from litevggt.io import (
     write_colmap_text,
 )
 from litevggt.utils.geometry import quat_to_mat
+from conftest import optional_import
 
 NAMES = ["frame_000.png", "dir/frame_001.jpg", "IMG_0001_2.JPG", "x"]
 
@@ -259,7 +260,7 @@ def test_writing_one_format_leaves_the_other_alone(tmp_path, caplog):
 # pycolmap (COLMAP's reader and writer)
 # ------------------------------------------------------------------------------------------------
 def _pycolmap():
-    return pytest.importorskip("pycolmap", reason="pycolmap is in the 'test' extra: pip install -e '.[test]'")
+    return optional_import("pycolmap", "pycolmap is in the 'test' extra: pip install -e '.[test]'")
 
 
 def _cam_from_world(image):

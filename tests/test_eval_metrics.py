@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from litevggt.eval import metrics as M
+from conftest import optional_import
 
 
 def _rot(axis, deg):
@@ -43,6 +44,7 @@ def _trajectory(S=8, seed=0):
 
 
 # ------------------------------------------------------------------------------------------------ clouds
+@pytest.mark.usefixtures("needs_scipy")
 def test_identical_clouds_give_zero():
     p = np.random.default_rng(0).uniform(-1, 1, (500, 3))
     assert M.accuracy(p, p) == 0.0
@@ -54,6 +56,7 @@ def test_identical_clouds_give_zero():
     assert M.scannet_chamfer(p, p) == 0.0
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_known_offset_gives_the_offset():
     p = _grid(6, 1.0)
     q = p + np.array([0.0, 0.0, 0.1])  # every point's nearest neighbour is its own shifted copy
@@ -68,6 +71,7 @@ def test_known_offset_gives_the_offset():
     assert f == {"f1_x5": 0.0, "f1_x10": pytest.approx(100.0)}
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_partial_overlap_precision_recall():
     p = _grid(4, 1.0)  # 64 points
     extra = p[:16] + np.array([10.0, 0, 0])  # 16 far outliers in the prediction
@@ -77,6 +81,7 @@ def test_partial_overlap_precision_recall():
     assert f1 == pytest.approx(2 * prec * rec / (prec + rec))
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_normals_and_normal_consistency_of_tilted_planes():
     rng = np.random.default_rng(1)
     xy = rng.uniform(-1, 1, (2000, 2))
@@ -142,6 +147,7 @@ def test_umeyama_returns_a_proper_rotation_for_a_mirror():
     assert np.linalg.det(sim.rotation) == pytest.approx(1.0)
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_icp_recovers_a_small_rigid_motion():
     rng = np.random.default_rng(5)
     # three orthogonal textured planes: a well-constrained cloud
@@ -233,7 +239,8 @@ def test_align_cameras_on_a_straight_path_uses_orientations():
 
 # ------------------------------------------------------------------------------------------------ references
 def test_cross_check_against_open3d():
-    o3d = pytest.importorskip("open3d", reason="open3d is not installed; the cross-check needs it")
+    o3d = optional_import("open3d", "the Chamfer / voxel cross-check needs it")
+    optional_import("scipy.spatial", "litevggt.eval's Chamfer distance uses scipy's cKDTree")
     rng = np.random.default_rng(8)
     a, b = rng.uniform(0, 1, (2000, 3)), rng.uniform(0, 1, (1500, 3)) + 0.02
     pa, pb = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
@@ -248,10 +255,9 @@ def test_cross_check_against_open3d():
 
 
 def test_cross_check_against_evo():
-    pytest.importorskip("evo", reason="evo is not installed; the ATE / RPE cross-check needs it")
-    from evo.core import metrics as evo_metrics
-    from evo.core import sync  # noqa: F401
-    from evo.core.trajectory import PoseTrajectory3D
+    evo_metrics = optional_import("evo.core.metrics", "the ATE / RPE cross-check needs evo")
+    optional_import("evo.core.sync", "the ATE / RPE cross-check needs evo")
+    PoseTrajectory3D = optional_import("evo.core.trajectory", "the ATE / RPE cross-check needs evo").PoseTrajectory3D
 
     gt = _trajectory(12, seed=1)
     noisy = gt.copy()

@@ -36,6 +36,7 @@ def _common(out, dataset_root, dataset, res="70"):
 
 
 # ------------------------------------------------------------------------------------------------ end to end
+@pytest.mark.usefixtures("needs_scipy")
 def test_scannet_end_to_end_two_methods_and_resume(roots, tmp_path):
     out = tmp_path / "run"
     argv = _common(out, roots / "scannet", "scannet") + ["--method", "vggt,lite", "--frames", "6"]
@@ -72,6 +73,7 @@ def test_scannet_end_to_end_two_methods_and_resume(roots, tmp_path):
     assert main(_common(out, roots / "scannet", "scannet") + ["--method", "lite", "--frames", "5"]) == 2
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_7scenes_end_to_end_compare_methods(roots, tmp_path):
     res = compare_methods("7scenes", roots / "7scenes", tmp_path / "run7", methods=("vggt", "lite"), resolution=70,
                           kf_every=2, progress=False)
@@ -107,6 +109,7 @@ class _Oracle(torch.nn.Module):
                 "world_points": torch.from_numpy(self.points).float()[None], "world_points_conf": torch.full_like(d, 10.0)}
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_oracle_prediction_scores_perfectly_on_7scenes(roots):
     ds = D.open_dataset("7scenes", roots / "7scenes", kf_every=1)
     scene = ds.load("synthetic_seq-01")
@@ -124,6 +127,7 @@ def test_oracle_prediction_scores_perfectly_on_7scenes(roots):
     assert m["acc"] < 3e-3 and m["comp"] < 3e-3 and m["nc"] > 0.99
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_oracle_prediction_scores_well_on_scannet(roots):
     ds = D.open_dataset("scannet", roots / "scannet", frames=6)
     scene = ds.load("scene0000_00")

@@ -6,11 +6,11 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import run_cli as run
+from conftest import optional_import, run_cli as run
 from litevggt.io.glb import OPENCV_TO_GLTF, write_glb
 
-trimesh = pytest.importorskip("trimesh", reason="the GLB export needs trimesh: pip install 'litevggt[glb]' "
-                              "(the test extra installs it)")
+trimesh = optional_import("trimesh", "the GLB export needs trimesh: pip install 'litevggt[glb]'; "
+                                      "the test extra installs it")
 
 
 def _cams(S=3):

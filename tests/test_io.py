@@ -29,6 +29,7 @@ from litevggt.io import (
     write_ply,
 )
 from litevggt.utils.geometry import quat_to_mat
+from conftest import optional_import
 
 
 def _cameras(S: int, seed: int = 0):
@@ -252,7 +253,7 @@ def test_ply_read_errors_name_the_file(tmp_path):
 
 
 def test_ply_cross_check_with_plyfile(tmp_path):
-    plyfile = pytest.importorskip("plyfile", reason="plyfile not installed (optional cross-check)")
+    plyfile = optional_import("plyfile", "optional cross-check")
     rng = np.random.default_rng(2)
     pts = rng.normal(size=(33, 3)).astype(np.float32)
     rgb = rng.integers(0, 256, (33, 3), dtype=np.uint8)

@@ -272,6 +272,7 @@ def test_cli_low_memory_auto_on_off(scene_dir, tmp_path, capsys, monkeypatch):
     np.testing.assert_allclose(b["intrinsics"], a["intrinsics"], rtol=1e-4)
 
 
+@pytest.mark.usefixtures("needs_scipy")
 def test_eval_runner_switches_to_low_memory_per_scene(monkeypatch):
     """The evaluation plans each scene's memory: with too little free memory for a normal forward it runs the
     low-memory one and gets the same predictions."""

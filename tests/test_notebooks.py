@@ -4,6 +4,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import optional_import
+
 pytestmark = pytest.mark.slow
 
 NOTEBOOKS = sorted((Path(__file__).parents[1] / "notebooks").glob("*.ipynb"))
@@ -11,8 +13,8 @@ NOTEBOOKS = sorted((Path(__file__).parents[1] / "notebooks").glob("*.ipynb"))
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_notebook_executes(path, tmp_path):
-    nbformat = pytest.importorskip("nbformat", reason="notebook tests need the [test] extra (nbformat)")
-    nbclient = pytest.importorskip("nbclient", reason="notebook tests need the [test] extra (nbclient)")
+    nbformat = optional_import("nbformat", "notebook tests need the [test] extra (nbformat)")
+    nbclient = optional_import("nbclient", "notebook tests need the [test] extra (nbclient)")
     book = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in book.cells if c.cell_type == "code"), "stored outputs"
     client = nbclient.NotebookClient(book, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})

@@ -39,6 +39,7 @@ from litevggt.quant import (
 from litevggt.quant import te as te_backend
 from litevggt.quant.base import ORIGINAL_ATTR
 from conftest import needs_float64
+from conftest import optional_import
 
 KEYS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 U = 2.0 ** -4
@@ -812,7 +813,7 @@ def test_te_layernorm_mlp_fusion_against_a_stub(model, images, stub_te, caplog):
 @pytest.mark.device  # Transformer Engine on CUDA against the emulation, layer by layer
 @pytest.mark.skipif(not CUDA_FP8, reason=NO_CUDA_FP8)
 def test_te_backend_on_gpu(model, images):
-    pytest.importorskip("transformer_engine", reason="Transformer Engine is not installed (pip install 'litevggt[fp8]')")
+    optional_import("transformer_engine", "pip install 'litevggt[fp8]'")
     te_backend._classes.cache_clear()
     model = model.cuda()
     images = images.cuda()

@@ -14,6 +14,7 @@ from litevggt.utils import (
     preprocess_images,
 )
 from litevggt.utils.images import _exif_orientation
+from conftest import optional_import
 
 LOGGER = "litevggt.utils.images"
 
@@ -120,7 +121,7 @@ def test_resamplers_agree_on_smooth_upscale():
 
 
 def test_antialias_resize_is_close_to_pil_bicubic():
-    PIL = pytest.importorskip("PIL.Image", reason="Pillow is only used as a reference here")
+    PIL = optional_import("PIL.Image", "Pillow is only used as a reference here")
     rng = np.random.default_rng(1)
     img = cv2.GaussianBlur((rng.random((300, 420, 3)) * 255).astype(np.uint8), (0, 0), 1.0)
     x = preprocess_images([img], target_size=112)  # 84x112: a 3.75x downscale
@@ -216,8 +217,8 @@ def test_load_image_alpha_composited_on_white(tmp_path):
 
 
 def test_load_image_exif_orientation_all_values_png(tmp_path):
-    Image = pytest.importorskip("PIL.Image", reason="Pillow writes the EXIF-tagged fixtures")
-    ImageOps = pytest.importorskip("PIL.ImageOps", reason="Pillow writes the EXIF-tagged fixtures")
+    Image = optional_import("PIL.Image", "Pillow writes the EXIF-tagged fixtures")
+    ImageOps = optional_import("PIL.ImageOps", "Pillow writes the EXIF-tagged fixtures")
     base = _smooth(5, 7)
     for orientation in range(1, 9):
         exif = Image.Exif()
@@ -232,8 +233,8 @@ def test_load_image_exif_orientation_all_values_png(tmp_path):
 
 
 def test_load_image_exif_orientation_jpeg(tmp_path):
-    Image = pytest.importorskip("PIL.Image", reason="Pillow writes the EXIF-tagged fixture")
-    ImageOps = pytest.importorskip("PIL.ImageOps", reason="Pillow writes the EXIF-tagged fixture")
+    Image = optional_import("PIL.Image", "Pillow writes the EXIF-tagged fixture")
+    ImageOps = optional_import("PIL.ImageOps", "Pillow writes the EXIF-tagged fixture")
     exif = Image.Exif()
     exif[0x0112] = 6  # rotate 90 degrees clockwise for display
     path = tmp_path / "rot.jpg"

@@ -14,10 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import run_cli as run
+from conftest import optional_import, run_cli as run
 
-viser = pytest.importorskip("viser", reason="the viewer needs viser: pip install 'litevggt[viewer]' "
-                            "(the test extra installs it)")
+viser = optional_import("viser", "the viewer needs viser: pip install 'litevggt[viewer]'; the test extra installs it")
 from litevggt.viewer import NotAResult, load_result, serve  # noqa: E402
 
 CHROMIUM = next((p for p in ("/usr/bin/chromium", "/usr/bin/chromium-browser", shutil.which("chromium") or "")
@@ -94,7 +93,7 @@ def test_view_command_prints_the_address_and_serves(result_dir):
                     reason="the browser test needs headless Chromium and its driver: apt-get install chromium "
                            "chromium-driver (Debian); .ci/run tries to install them")
 def test_viewer_in_headless_chromium(result_dir, tmp_path):
-    webdriver = pytest.importorskip("selenium.webdriver", reason="pip install selenium (the test extra installs it)")
+    webdriver = optional_import("selenium.webdriver", "pip install selenium (the test extra installs it)")
     from selenium.webdriver.chrome.service import Service
 
     v = serve(result_dir, port=_free_port())
