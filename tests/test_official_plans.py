@@ -101,7 +101,12 @@ def test_projection_is_the_official_draw(vectors):
 # ---------------------------------------------------------------------------------------- plans
 @pytest.mark.parametrize("name,layer", PLAN_CASES)
 def test_plan_matches_official(vectors, name, layer):
-    """Fed the stored GA map and metric, the plan equals the official one exactly."""
+    """Fed the stored GA map and metric, the plan equals the official one exactly.
+
+    Exact on every processor: the partition is integer work on the stored bf16 map, and the matching's
+    bf16 norms and similarities, although float32 sums whose order depends on the kernel, give the same
+    best value and first best destination for every source in any summation order
+    (test_plan_inputs_do_not_depend_on_the_summation_order)."""
     d = vectors[name]
     S, H, W, Nm = CASES[name]
     Hp, Wp = H // 14, W // 14
@@ -136,6 +141,70 @@ def test_plan_matches_official(vectors, name, layer):
     assert torch.equal((role == 2) | (role == 3), is_prot) and not (role == 4).any()
     twice = torch.bincount(part.kept_idx[0], minlength=N) == 2
     assert torch.equal(twice, role == 3) and int(twice.sum()) == DUPLICATED[name]
+
+
+def _sums_in_orders(p: torch.Tensor) -> dict[str, torch.Tensor]:
+    """float32 sums over the last dim (64) of ``p`` (exact float32 terms) in fixed orders, with elementwise
+    adds only (so each order rounds the same on every machine): sequential, reversed, pairwise, and
+    4 / 8 / 16 / 32 interleaved lanes folded pairwise (how SIMD kernels of those widths sum)."""
+    C = p.shape[-1]
+    out = {"sequential": p[..., 0].clone(), "reversed": p[..., C - 1].clone()}
+    for k in range(1, C):
+        out["sequential"] = out["sequential"] + p[..., k]
+        out["reversed"] = out["reversed"] + p[..., C - 1 - k]
+
+    def fold(x):
+        while x.shape[-1] > 1:
+            x = x[..., 0::2] + x[..., 1::2]
+        return x[..., 0]
+
+    out["pairwise"] = fold(p)
+    for lanes in (4, 8, 16, 32):
+        x = p.reshape(p.shape[:-1] + (C // lanes, lanes))
+        acc = x[..., 0, :].clone()
+        for k in range(1, C // lanes):
+            acc = acc + x[..., k, :]
+        out[f"{lanes} lanes"] = fold(acc)
+    return out
+
+
+@pytest.mark.parametrize("name,layer", PLAN_CASES)
+def test_plan_inputs_do_not_depend_on_the_summation_order(vectors, name, layer):
+    """Why test_plan_matches_official may be exact on every processor.
+
+    The matching rounds float32 sums to bf16: the metric's norm (64 squares) and the similarities (64
+    products; bf16 x bf16 products and squares are exact in float32). The kernel decides the summation
+    order (SIMD width, blocking, threads), and some similarities do change by one bf16 step between orders
+    (3 to 18 of some 10^5 per plan here, counted over the orders). Summed in 7 orders, no norm changes, and every source keeps its best
+    similarity and its first best destination in the official order, which is the official assignment.
+    Only destinations within 2^-5 (4 bf16 steps at [1, 2)) of a source's float64 best are summed: float32
+    sums of 64 terms of magnitude <= 1 are within 64 * 2^-24 = 3.8e-6 of the exact value, so no other
+    destination can reach the maximum in any order."""
+    d = vectors[name]
+    metric = d[f"L{layer}_metric"]  # [N, C] bf16
+    assert metric.dtype == torch.bfloat16 and metric.shape[1] == 64
+    sq = metric.float() ** 2  # exact
+    norms = {o: s.sqrt().bfloat16() for o, s in _sums_in_orders(sq).items()}
+    assert all(torch.equal(n, norms["sequential"]) for n in norms.values()), "a bf16 norm depends on the order"
+    assert torch.equal(metric.norm(dim=-1), norms["sequential"])  # this machine's kernel: one of them
+    m = metric / norms["sequential"][:, None]  # bf16 elementwise, as the official code
+    src, dst = d[f"L{layer}_merged_src_flat"].long(), d[f"L{layer}_dst_idx_flat"].long()
+    exact = m[src].double() @ m[dst].double().t()  # [n_src, D], float64 (error ~1e-16)
+    cand = exact >= exact.max(dim=1, keepdim=True).values - 2.0 ** -5
+    rows, cols = cand.nonzero(as_tuple=True)
+    assert 0 < len(rows) <= 20 * len(src)
+    sums = _sums_in_orders(m[src[rows]].float() * m[dst[cols]].float())  # [n_pairs] per order
+    chosen = {}
+    for order, s in sums.items():
+        sim = torch.full(exact.shape, -float("inf"), dtype=torch.bfloat16)
+        sim[rows, cols] = s.bfloat16()
+        best = sim.max(dim=1).values
+        first = (sim == best[:, None]).int().argmax(dim=1)  # the first maximum in the official order
+        chosen[order] = (best, first)
+    ref_best, ref_first = chosen["sequential"]
+    for order, (best, first) in chosen.items():
+        assert torch.equal(best, ref_best) and torch.equal(first, ref_first), order
+    assert torch.equal(dst[ref_first].int(), d[f"L{layer}_merged_dst_flat"])
 
 
 @pytest.mark.parametrize("name,layer", [("case_S4_224x224", 0), ("case_S4_224x224", 20)])
@@ -183,6 +252,8 @@ def test_merge_and_unmerge_as_official(vectors, name, layer):
 
 
 def test_metric_norm_is_bf16(vectors):
+    # A float32 reduction rounded to bf16, exact here: no norm of these vectors changes with the summation
+    # order (test_plan_inputs_do_not_depend_on_the_summation_order sums them in 7 orders).
     d = vectors["case_S4_224x224"]
     assert torch.equal(d["L0_metric"].norm(dim=-1), d["L0_metric_norm"])
 
@@ -286,7 +357,8 @@ def test_model_runs_official_plans(model_and_images, caplog):
     assert stats.tokens_per_layer == {i: K for i in range(24)}
     assert all(p.partition.official and p.extra_pos is not None for p in stats.plans.values())
     proj = official_projection(64, 32, seed=0)
-    scores = official_ga_map(normalize_images(images), seen["patch"].view(1, S, Hp * Wp, -1), proj,
+    patch = seen["patch"].view(1, S, Hp * Wp, -1).to(torch.bfloat16)  # the official aggregator's rounding
+    scores = official_ga_map(normalize_images(images), patch, proj,
                              MergeConfig.official(), patch_size=14)
     for layer in (0, 15):
         ref = build_official_plan(scores, seen[f"L{layer}"], T, MergeConfig.official())

@@ -48,8 +48,9 @@ def _random_se3(n, generator, dtype=torch.float64):
 
 
 # ------------------------------------------------------------------------------------------------
-# parity with upstream (reached: extrinsics, intrinsics and round trip bit-identical (0.0);
-# world points 0.0 for numpy input, 3.0e-7 max abs for float32 torch input)
+# parity with upstream (reached: extrinsics, intrinsics and round trip bit-identical (0.0); world
+# points 0.0 for numpy input on the machine that made the vectors, 1.2e-7 (one float32 step of the
+# translation) on an AMD EPYC, 3.0e-7 max abs for float32 torch input)
 # ------------------------------------------------------------------------------------------------
 def test_pose_encoding_to_extri_intri_matches_vectors(vec):
     E, K = pose_encoding_to_extri_intri(vec["pose_enc"], vec["image_size_hw"])
@@ -57,6 +58,9 @@ def test_pose_encoding_to_extri_intri_matches_vectors(vec):
     assert E.dtype == K.dtype == torch.float32
     assert_close(E, vec["extrinsics"], **TOL)
     assert_close(K, vec["intrinsics"], **TOL)
+    # Elementwise ops only, in upstream's order (quaternion products, tan of the field of view): bit-exact
+    # against the stored vectors under every kernel and thread variation of README's "Numerical
+    # portability" (no reduction, no BLAS; tensors of 3 elements take the scalar path of any SIMD build).
     assert (E - vec["extrinsics"]).abs().max() == 0 and (K - vec["intrinsics"]).abs().max() == 0
 
 
@@ -78,13 +82,23 @@ def test_roundtrip_equals_pose_enc_up_to_quaternion_sign(vec):
     assert (vec["pose_enc"][0, 0, 6] < 0) and (vec["pose_enc_roundtrip"][0, 0, 6] > 0)
 
 
-def test_unproject_numpy_matches_vectors_bitwise(vec):
+def test_unproject_numpy_matches_vectors_to_float32_rounding(vec):
     depth = vec["depth"].numpy()
-    out = unproject_depth_map_to_point_map(depth, vec["extrinsics"][0].numpy(), vec["intrinsics"][0].numpy())
+    E = vec["extrinsics"][0].numpy()
+    out = unproject_depth_map_to_point_map(depth, E, vec["intrinsics"][0].numpy())
     assert isinstance(out, np.ndarray) and out.dtype == np.float64 and out.shape == (3, 28, 42, 3)
     ref = vec["world_points_float64"].numpy()
     assert_close(torch.from_numpy(out), torch.from_numpy(ref), **TOL)
-    assert np.abs(out - ref).max() == 0.0  # same op order as upstream
+    # Same op order as upstream, but not bit-exact on every processor: upstream's t_inv = -R^T t is a
+    # float32 matmul (3-term dot products), whose rounding depends on the kernel numpy picks at run time
+    # (FMA or not, summation order); the rest is elementwise or float64. Two such dot products differ by
+    # at most 2 * gamma_3 * sum|R^T||t| (gamma_3 = 3 u, u = 2^-24 for float32): 5.3e-7 here; the float64
+    # transform adds ~1e-15. Measured: 0.0 on the machine that made the vectors, 1.19e-7 (one float32 step
+    # of |t| in [1, 2)) on an AMD EPYC with numpy 2.4 / OpenBLAS 0.3.31, for every OPENBLAS_CORETYPE.
+    R_inv = np.swapaxes(E[..., :3, :3], -1, -2).astype(np.float64)
+    bound = 2 * 3 * 2.0 ** -24 * float((np.abs(R_inv) @ np.abs(E[..., :3, 3:4].astype(np.float64))).max())
+    bound += 16 * np.finfo(np.float64).eps * float(np.abs(ref).max())
+    assert np.abs(out - ref).max() <= bound, (np.abs(out - ref).max(), bound)
 
 
 def test_unproject_torch_matches_vectors(vec):
