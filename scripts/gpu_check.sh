@@ -5,7 +5,8 @@
 #            upstream's vectors in float32 without TF32 and under bf16 autocast, the merge properties and the
 #            brute-force reference, merged attention and both forms of its size bias, the low-memory forward with
 #            taps on the device and offloaded, FP8 torch / Transformer Engine against the emulation per layer,
-#            compiled vs eager, the CLI on the device, sharded vs one process on 2+ GPUs), within `timeout 200`.
+#            compiled vs eager, the CLI on the device, sharded vs one process on 2+ GPUs), within `timeout 200`
+#            (420 s on the CPU fallback).
 #            On a CUDA machine only the CUDA cases run (LITEVGGT_TEST_DEVICES=cuda unless set; CI runs the CPU
 #            ones); without CUDA the CPU cases run and the CUDA ones are skipped with the reason. JUnit XML in
 #            OUTDIR/device_tests.xml, pytest's output in OUTDIR/device_tests.log; DEVICE_TESTS_K="expr" narrows
@@ -143,8 +144,10 @@ run_section() {
 
 # 1. Correctness on the device, first.
 if want tests; then
-  if [ -z "${LITEVGGT_TEST_DEVICES+set}" ] && python -c "import sys, torch; sys.exit(not torch.cuda.is_available())" 2>/dev/null; then
-    export LITEVGGT_TEST_DEVICES=cuda  # CI runs the CPU cases; the window is for the GPU ones
+  LIMIT="${DEVICE_TESTS_TIMEOUT:-420}"  # the CPU fallback: no window to fit (2 loaded cores: ~3.5 minutes)
+  if python -c "import sys, torch; sys.exit(not torch.cuda.is_available())" 2>/dev/null; then
+    LIMIT="${DEVICE_TESTS_TIMEOUT:-200}"
+    [ -n "${LITEVGGT_TEST_DEVICES+set}" ] || export LITEVGGT_TEST_DEVICES=cuda  # CI runs the CPU cases
   fi
   K_ARGS=()
   [ -n "${DEVICE_TESTS_K:-}" ] && K_ARGS=(-k "$DEVICE_TESTS_K")
@@ -152,9 +155,9 @@ if want tests; then
   t0=$(date +%s)
   rc=0
   # SIGINT first: pytest stops, reports the tests that ran and still writes the JUnit XML; KILL 20 s later.
-  timeout -s INT -k 20 "${DEVICE_TESTS_TIMEOUT:-200}" python -m pytest -m device -q -p no:cacheprovider \
+  timeout -s INT -k 20 "$LIMIT" python -m pytest -m device -q -p no:cacheprovider \
     --junitxml "$OUT/device_tests.xml" ${K_ARGS[@]+"${K_ARGS[@]}"} > "$OUT/device_tests.log" 2>&1 || rc=$?
-  if [ "$rc" -ne 0 ] && grep -q "KeyboardInterrupt" "$OUT/device_tests.log" && [ $(( $(date +%s) - t0 )) -ge "${DEVICE_TESTS_TIMEOUT:-200}" ]; then
+  if [ "$rc" -ne 0 ] && grep -q "KeyboardInterrupt" "$OUT/device_tests.log" && [ $(( $(date +%s) - t0 )) -ge "$LIMIT" ]; then
     rc=124  # pytest turned timeout's SIGINT into its own exit code: record the timeout
   fi
   printf '{"exit_code": %d, "wall_s": %d, "devices": "%s"}\n' "$rc" "$(( $(date +%s) - t0 ))" \
