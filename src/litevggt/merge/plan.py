@@ -743,6 +743,9 @@ class ForwardPlans:
             tokens = self.patch_tokens
             if tokens is None:
                 tokens = official.ga_tokens_fallback(metric, self.S, self.num_special)
+            # the official aggregator rounds the DINO patch tokens to bf16 before its GA map (aggregator.py:230),
+            # whatever the model's dtype: a float32 model must round them too, or ties and the ranking move
+            tokens = tokens.to(torch.bfloat16)
             proj = official.projection_for(self.proj, tokens.shape[-1], self.cfg, tokens.device)
             self.scores = official.official_ga_map(official.normalize_images(self.images), tokens, proj, self.cfg,
                                                    patch_size=self.patch_size)  # [B, S, Hp, Wp] bf16

@@ -75,13 +75,24 @@ class Aggregator(nn.Module):
         self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
     # ------------------------------------------------------------------ pieces reused by LiteAggregator
+    def normalize(self, images: Tensor) -> Tensor:
+        """ImageNet normalisation of [..., 3, H, W] images in [0, 1], in the images' precision (at least
+        the model's), then cast to the patch embedding's dtype: a 16-bit model given float32 images
+        normalises in float32 first, as upstream does under autocast."""
+        dtype = self._resnet_mean.dtype
+        if images.dtype != dtype and images.dtype in (torch.float32, torch.float64):
+            mean = torch.tensor(_RESNET_MEAN, dtype=images.dtype, device=images.device).view(1, 1, 3, 1, 1)
+            std = torch.tensor(_RESNET_STD, dtype=images.dtype, device=images.device).view(1, 1, 3, 1, 1)
+            return ((images - mean) / std).to(dtype)
+        return (images - self._resnet_mean) / self._resnet_std
+
     def embed(self, images: Tensor) -> tuple[Tensor, Tensor | None, tuple[int, int]]:
         """Normalise, patch-embed and prepend special tokens.
 
         Returns tokens [B*S, P, C], positions int64 [B*S, P, 2] (None without RoPE) and the grid (h, w).
         """
         B, S, _, H, W = images.shape
-        x = (images - self._resnet_mean) / self._resnet_std
+        x = self.normalize(images)
         patch = self.patch_embed(x.reshape(B * S, 3, H, W))  # [B*S, h*w, C] (DINOv2 or conv; same contract)
         h, w = H // self.patch_size, W // self.patch_size
         camera = expand_special(self.camera_token, B, S).to(patch.dtype)
@@ -96,7 +107,7 @@ class Aggregator(nn.Module):
         """Tokens [B, Sc, P, C] of frames ``first .. first+Sc-1`` of every scene (images [B, Sc, 3, H, W]);
         frame 0 gets the first-frame camera/register tokens. The same values as :meth:`embed`, per chunk."""
         B, Sc, _, H, W = images.shape
-        x = (images - self._resnet_mean) / self._resnet_std
+        x = self.normalize(images)
         patch = self.patch_embed(x.reshape(B * Sc, 3, H, W))  # [B*Sc, h*w, C]
         which = torch.ones(Sc, dtype=torch.long, device=patch.device)
         if first == 0:

@@ -68,7 +68,8 @@ class VGGT(nn.Module):
                 keep_all_layers: bool | None = None) -> dict[str, Any]:
         """Args:
             images: [S, 3, H, W] or [B, S, 3, H, W] RGB in [0, 1]; H, W multiples of the patch size.
-                Any floating dtype: images are cast to the model's parameter dtype (float64 -> float32).
+                Any floating dtype: images are cast to the model's parameter dtype (float64 -> float32); a
+                16-bit model normalises float32 images in float32 before the cast.
             query_points: [N, 2] or [B, N, 2] pixel (x, y) in frame 0, for the track head.
             keep_all_layers: keep all aggregator outputs (upstream's memory use) for this call.
 
@@ -78,16 +79,25 @@ class VGGT(nn.Module):
         """
         images = check_images(images, self.config.patch_size)
         param = next(self.parameters(), None)
+        trunk_images = images
         if param is not None and images.dtype != param.dtype:
+            # A 16-bit model given float32 (or float64) images: the aggregator normalises them in float32 and
+            # casts afterwards (as upstream under autocast and the official LiteVGGT code do; its merge plans
+            # read these images); the heads get the images in the model's dtype.
+            low = param.dtype in (torch.bfloat16, torch.float16) and images.dtype in (torch.float32, torch.float64)
+            trunk_images = images.float() if low else images.to(param.dtype)
             images = images.to(param.dtype)  # e.g. float64 images for a float32 model: cast, not a torch error
         if query_points is not None:
             if self.track_head is None:
                 raise ValueError("query_points given but the track head is disabled (enable_track=False)")
             query_points = check_query_points(query_points, images.shape[0])
-        return self._forward(images, query_points, keep_all_layers)
+        return self._forward(images, query_points, keep_all_layers, trunk_images)
 
-    def _forward(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None) -> dict[str, Any]:
-        tokens, psi = self.run_aggregator(images, keep_all_layers=keep_all_layers)
+    def _forward(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None,
+                 trunk_images: Tensor | None = None) -> dict[str, Any]:
+        """``trunk_images``: what the aggregator gets (default ``images``; float32 for a 16-bit model)."""
+        tokens, psi = self.run_aggregator(images if trunk_images is None else trunk_images,
+                                          keep_all_layers=keep_all_layers)
         lm = self.low_memory
         chunk = self.config.frames_chunk_size if lm is None or lm.head_chunk is None else lm.head_chunk
         out_dev = torch.device("cpu") if lm is not None and lm.offload_outputs else None
