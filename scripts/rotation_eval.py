@@ -213,6 +213,66 @@ def markdown_table(res: Dict[str, Any], base: Dict[str, Any], label: str) -> str
     return "\n".join(lines) + "\n"
 
 
+CURVE_KEYS = (("rot_err_first", "rot err vs frame 0"), ("auc@30", "AUC@30"), ("rra@15", "RRA@15"),
+              ("tdir_err", "t-dir err"), ("absrel", "AbsRel"))
+
+
+def curve_table(result: Dict[str, Any], set_name: str = "wide") -> str:
+    """Per run and checkpoint: the metrics of the full model and with the global blocks off."""
+    lines = [f"\n**Learning curves on the held-out `{set_name}` scenes** (full model / global blocks off / "
+             "no cross-view path; mean over scenes)\n",
+             "| run | step | train loss (last logged) | " + " | ".join(c for _, c in CURVE_KEYS) + " |",
+             "|---|---:|---:|" + "---:|" * len(CURVE_KEYS)]
+    for name, run in result["runs"].items():
+        train = {int(r["step"]): r for r in run["train"]}
+        for row in run["eval"]:
+            blk = row.get(set_name)
+            if blk is None:
+                continue
+            tr = train.get(row["step"], {})
+            loss = f"{tr['objective']:.2f}" if "objective" in tr else ""
+            cells = []
+            for k, _ in CURVE_KEYS:
+                fmt = "{:.3f}" if k == "absrel" else "{:.1f}"
+                cells.append(" / ".join(fmt.format(blk[v][k]["mean"]) if k in blk[v] else "" for v in VARIANTS))
+            lines.append(f"| {name} | {row['step']} | {loss} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(result: Dict[str, Any], path: Path, set_name: str = "wide") -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no plot")
+        return
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    for i, (name, run) in enumerate(result["runs"].items()):
+        color = f"C{i}"
+        tr = run["train"]
+        if tr:
+            axes[0].plot([r["step"] for r in tr], [r["objective"] for r in tr], color=color, alpha=0.6, label=name)
+        ev = [r for r in run["eval"] if set_name in r]
+        steps = [r["step"] for r in ev]
+        for ax, key in zip(axes[1:], ("rot_err_first", "auc@30", "absrel")):
+            for v, ls in zip(VARIANTS[:2], ("-", "--")):
+                ax.plot(steps, [r[set_name][v][key]["mean"] for r in ev], ls, color=color, marker="o", ms=3,
+                        label=f"{name} {v}")
+    base = result["baselines"].get(set_name, {})
+    for ax, key in zip(axes[1:], ("rot_err_first", "auc@30", "absrel")):
+        if key in base:
+            ax.axhline(base[key]["mean"], color="gray", lw=0.8, ls=":", label="identity poses / const depth")
+    for ax, title in zip(axes, ("train objective", f"rotation error vs frame 0 (deg), {set_name}",
+                                f"AUC@30, {set_name}", f"depth AbsRel, {set_name}")):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("step")
+    axes[0].legend(fontsize=7)
+    axes[1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", action="append", default=[], help="checkpoint name, file or folder (repeatable)")
@@ -261,6 +321,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                                      f"`{run.name}` at step {curve[-1]['step']}"))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if result["runs"]:
+        md.append(curve_table(result))
+        plot_curves(result, Path(str(out) + ".png"))
     Path(str(out) + ".json").write_text(json.dumps(result, indent=1) + "\n")
     Path(str(out) + ".md").write_text("".join(md))
     print(f"wrote {out}.json / .md ({time.perf_counter() - t0:.0f} s)")
