@@ -77,13 +77,17 @@ if os.path.exists(status_file):
                 continue
             tests[{"failure": "failed", "error": "errors", "skipped": "skipped"}[tag]] += 1
             if tag in ("failure", "error"):
-                parts = case.get("classname", "").split(".")
+                parts = [p for p in case.get("classname", "").split(".") if p]  # empty for a collection error
                 for i in range(len(parts), 0, -1):  # tests.test_x[.Class] -> tests/test_x.py[::Class]
                     if os.path.exists("/".join(parts[:i]) + ".py"):
                         parts = ["/".join(parts[:i]) + ".py"] + parts[i:]
                         break
                 el = kinds[tag]
-                msg = el.get("message") or ((el.text or "").strip().splitlines() or [""])[-1]
+                msg = el.get("message") or ""
+                if msg in ("", "collection failure"):  # the cause is in the text: its last "E   ..." line
+                    lines = [ln.strip() for ln in (el.text or "").splitlines() if ln.strip()]
+                    cause = [ln[1:].strip() for ln in lines if ln.startswith("E ")] or lines[-1:]
+                    msg = f"{msg}: {cause[-1]}" if msg and cause else (cause[-1] if cause else msg)
                 tests["failures"].append({"id": "::".join(parts + [case.get("name", "")]), "kind": tag,
                                           "message": " ".join(msg.split())[:600]})
     else:
@@ -155,7 +159,9 @@ if want tests; then
   t0=$(date +%s)
   rc=0
   # SIGINT first: pytest stops, reports the tests that ran and still writes the JUnit XML; KILL 20 s later.
-  timeout -s INT -k 20 "$LIMIT" python -m pytest -m device -q -p no:cacheprovider \
+  # --continue-on-collection-errors: a module that cannot be imported here (a missing optional dependency) is
+  # one error in the summary, not a run with no tests at all.
+  timeout -s INT -k 20 "$LIMIT" python -m pytest -m device -q -p no:cacheprovider --continue-on-collection-errors \
     --junitxml "$OUT/device_tests.xml" ${K_ARGS[@]+"${K_ARGS[@]}"} > "$OUT/device_tests.log" 2>&1 || rc=$?
   if [ "$rc" -ne 0 ] && grep -q "KeyboardInterrupt" "$OUT/device_tests.log" && [ $(( $(date +%s) - t0 )) -ge "$LIMIT" ]; then
     rc=124  # pytest turned timeout's SIGINT into its own exit code: record the timeout

@@ -97,16 +97,19 @@ def test_failures_come_first_with_ids_and_messages(tmp_path):
     fake = tmp_path / "fake" / "test_fake_device.py"
     fake.parent.mkdir()
     fake.write_text(_FAKE)
+    (fake.parent / "test_fake_import.py").write_text("import litevggt_no_such_module\n")  # a collection error
     out = tmp_path / "out"
-    r = _run(out, PYTEST_ADDOPTS=f"{fake} -p no:randomly")
+    r = _run(out, PYTEST_ADDOPTS=f"{fake.parent} -p no:randomly")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]  # a failing test is reported, not fatal
     summary = json.loads((out / "summary.json").read_text())
     tests = summary["tests"]
     assert {k: tests[k] for k in ("total", "passed", "failed", "errors", "skipped")} == _xml_counts(out / "device_tests.xml")
-    assert (tests["total"], tests["passed"], tests["failed"], tests["errors"], tests["skipped"]) == (6, 2, 2, 1, 1)
-    assert list(summary)[0] == "verdict" and summary["verdict"].startswith("DEVICE TESTS FAILED: 2 failed, 1 errors")
+    # the module that cannot be imported is one error; the other module's tests still ran
+    assert (tests["total"], tests["passed"], tests["failed"], tests["errors"], tests["skipped"]) == (7, 2, 2, 2, 1)
+    assert list(summary)[0] == "verdict" and summary["verdict"].startswith("DEVICE TESTS FAILED: 2 failed, 2 errors")
     by_id = {f["id"].split("::")[-1]: f for f in tests["failures"]}
-    assert set(by_id) == {"test_fails", "test_errors", "test_param[2]"}
+    assert set(by_id) == {"test_fails", "test_errors", "test_param[2]", "test_fake_import"}, by_id
+    assert by_id["test_fake_import"]["kind"] == "error" and "litevggt_no_such_module" in by_id["test_fake_import"]["message"]
     assert by_id["test_fails"]["kind"] == "failure" and "arithmetic is off" in by_id["test_fails"]["message"]
     assert by_id["test_errors"]["kind"] == "error" and "fixture exploded" in by_id["test_errors"]["message"]
     assert "n is 2" in by_id["test_param[2]"]["message"]
