@@ -373,7 +373,7 @@ def load_track_head(cfg, ckpt: Any, device, image_hw: tuple[int, int] | None = N
     import torch
 
     from .checkpoint import check_finite, filter_checkpoint, read_checkpoint
-    from .models.vggt import build_heads
+    from .heads import build_heads
     from .weights import is_shipped, shipped_info
 
     sd = {}

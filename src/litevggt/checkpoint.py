@@ -223,7 +223,7 @@ def drop_disabled_heads(model: nn.Module, sd: Mapping[str, Tensor]) -> tuple[dic
     present = {h: ks for h, ks in present.items() if ks}
     if not present:
         return dict(sd), {}
-    from .models.vggt import build_heads
+    from .heads import build_heads
 
     with torch.device("meta"):
         heads = {h: build_heads(cfg, only=h)[h] for h in present}

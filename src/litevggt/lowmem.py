@@ -84,6 +84,12 @@ class LowMemoryConfig:
     def queries(self) -> int:
         return self.query_chunk or self.token_chunk
 
+    def run_aggregator(self, agg: nn.Module, images: Tensor,
+                       keep_all_layers: bool | None) -> tuple[list[Tensor | None], int]:
+        """The aggregator's forward with this configuration (:func:`aggregator_forward`): the aggregator
+        calls it when it holds a low-memory configuration, without importing this module."""
+        return aggregator_forward(agg, images, keep_all_layers, self)
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["tap_dtype"] = None if self.tap_dtype is None else str(self.tap_dtype).replace("torch.", "")

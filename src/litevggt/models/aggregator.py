@@ -70,7 +70,8 @@ class Aggregator(nn.Module):
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, C))
         self.register_token = nn.Parameter(torch.zeros(1, 2, cfg.num_register_tokens, C))
         self.gradient_checkpointing = False  # recompute each block in backward (training memory)
-        self.low_memory = None  # a litevggt.lowmem.LowMemoryConfig: chunked inference (VGGT.enable_low_memory)
+        self.low_memory = None  # a strategy with run_aggregator(agg, images, keep_all_layers): litevggt.lowmem's
+        # LowMemoryConfig (VGGT.enable_low_memory); None: the loop below
         self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
         self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
@@ -129,10 +130,8 @@ class Aggregator(nn.Module):
             images: [B, S, 3, H, W] in [0, 1], H and W multiples of the patch size.
             keep_all_layers: override ``cfg.keep_all_layers`` for this call.
         """
-        if self.low_memory is not None:
-            from ..lowmem import aggregator_forward
-
-            return aggregator_forward(self, images, keep_all_layers, self.low_memory)
+        if self.low_memory is not None:  # a forward strategy handed in by VGGT.enable_low_memory
+            return self.low_memory.run_aggregator(self, images, keep_all_layers)
         cfg = self.cfg
         B, S, _, H, W = images.shape
         tokens, pos, _ = self.embed(images)

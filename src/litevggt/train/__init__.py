@@ -19,7 +19,7 @@ __all__ = [
 # The training loop (``litevggt train``): configuration, schedule, data, trainer, checkpoints.
 from .config import ColorJitterConfig, DataConfig, OptimConfig, SourceConfig, TrainConfig
 from .data import BatchPlan, DynamicBatchSampler, TrainDataset
-from .distributed import run_local_group
+from .local_group import run_local_group
 from .schedule import WarmupCosine
 from .state import ResumeError, latest_checkpoint, load_trained
 from .trainer import OutputExists, Trainer, TrainingDiverged, TrainResult
