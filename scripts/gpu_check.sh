@@ -17,7 +17,8 @@
 #   memory   normal vs low-memory forward, peak memory at 200 and 1000 frames (2 x 4 minutes).
 #   sp       sequence-parallel over NCCL where 2+ GPUs exist (7 minutes).
 #   compile  eager vs inductor aggregator forward (5 minutes).
-# OUTDIR/summary.json (rewritten after every section): a verdict first (a failing correctness test is reported
+# OUTDIR/summary.json (rewritten after every section, and kept across calls with the same OUTDIR, so that
+# SECTIONS=tests then SECTIONS=bench leave one summary of both): a verdict first (a failing correctness test is reported
 # there, and printed at the top of the output and again at the end), the tests' counts (passed / failed /
 # skipped / errors), the failing test ids with their messages, device and torch version, then every section's
 # status (ok, or stopped: timeout / exit code) and files.
@@ -43,7 +44,8 @@ PY
 cat "$OUT/env.txt"
 SECTIONS="${SECTIONS:-tests bench memory sp compile}"
 want() { [[ " $SECTIONS " == *" $1 "* ]]; }
-: > "$OUT/sections.tsv"
+touch "$OUT/sections.tsv"  # kept across calls with the same OUTDIR (a section run again replaces its entry)
+RAN_OTHER=0
 
 # summary.json from the JUnit XML and the sections so far; with "print", the verdict and failures to stdout.
 write_summary() {
@@ -118,7 +120,7 @@ else:
 for line in open(os.path.join(out, "sections.tsv")):
     name, status, wall, files = (line.rstrip("\n").split("\t") + ["", "", ""])[:4]
     summary["sections"][name] = {"status": status, "wall_s": float(wall) if wall else None,
-                                 "files": [f for f in files.split(",") if f]}
+                                 "files": [f for f in files.split(",") if f and os.path.exists(os.path.join(out, f))]}
 with open(os.path.join(out, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1)
 if mode == "print":
@@ -143,6 +145,7 @@ run_section() {
   else status="stopped (error, exit $rc)"; fi
   [ "$rc" -eq 0 ] || echo "$name stopped (timeout or error, exit $rc)"
   printf '%s\t%s\t%s\t%s\n' "$name" "$status" "$(( $(date +%s) - t0 ))" "$files" >> "$OUT/sections.tsv"
+  RAN_OTHER=1
   write_summary || echo "could not write $OUT/summary.json"
 }
 
@@ -169,7 +172,7 @@ if want tests; then
   printf '{"exit_code": %d, "wall_s": %d, "devices": "%s"}\n' "$rc" "$(( $(date +%s) - t0 ))" \
     "${LITEVGGT_TEST_DEVICES:-}" > "$OUT/tests_status.json"
   echo "pytest -m device: $(grep -E '(passed|failed|error|skipped|deselected|no tests ran)' "$OUT/device_tests.log" | tail -1)"
-  write_summary print
+  write_summary print || echo "could not write $OUT/summary.json"
 fi
 
 # 2. Benchmarks. Frame counts start small so that a budget overrun still leaves results; OOM is recorded per variant.
@@ -206,6 +209,7 @@ elif [ "$NGPU" -ge 2 ]; then
 else
   echo "sequence-parallel (NCCL) check skipped: $NGPU GPU(s) here, it needs 2 or more"
   printf 'sp\tskipped (%s GPU(s) here, it needs 2 or more)\t0\t\n' "$NGPU" >> "$OUT/sections.tsv"
+  RAN_OTHER=1
   write_summary || true
 fi
 # torch.compile (issue 11): eager vs inductor aggregator forward, VGGT and LiteVGGT, on the GPU (float32).
@@ -215,7 +219,7 @@ compile_check() {
 }
 want compile && run_section compile compile_cuda.json,compile.log compile_check
 # The recap last as well (what a truncated output shows): the tests' verdict first.
-if [ -s "$OUT/sections.tsv" ]; then
+if [ "$RAN_OTHER" -eq 1 ]; then
   echo
-  write_summary print
+  write_summary print || echo "could not write $OUT/summary.json"
 fi
