@@ -6,6 +6,7 @@ scenes use ``2 * (seed * 2**32 + k)`` (+1 for validation) with a run seed >= 1, 
 
 - ``wide``: varied rooms (:func:`litevggt.data.wide.random_varied_scene`) seen along wide-baseline paths
   (:func:`litevggt.data.wide.wide_trajectory`, relative rotations up to 180 deg), seeds 970000 + i;
+- ``wide4``: the same scenes and paths seen by 4 frames (the sweep in 3 steps of up to 60 deg);
 - ``paths``: the accuracy study's default rooms with the orbit / walk / handheld paths (seeds
   900000 + 1000 S + i), where depth is compared with the shipped model.
 
@@ -59,13 +60,13 @@ def held_out_scenes(kind: str, n: int, frames: int = 16, hw=(84, 112)) -> List[D
     out = []
     tex = load_textures()
     for i in range(n):
-        if kind == "wide":
+        if kind in ("wide", "wide4"):
             seed = WIDE_SEED + i
             scene = random_varied_scene(seed)
             E = wide_trajectory(scene, frames, seed, dtype=torch.float64).float()
             K = pinhole_intrinsics(frames, H, W, 65.0)
             images, depth = scene.render(E, K, H, W, textures=tex)
-            name = f"wide_{seed}"
+            name = f"{kind}_{seed}"
         elif kind == "paths":
             seed = PATHS_SEED + 1000 * frames + i
             sc = render_scene(num_frames=frames, height=H, width=W, trajectory=PATH_KINDS[i % 3], seed=seed,
@@ -279,6 +280,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--run", action="append", default=[], help="training output: evaluate every checkpoint")
     ap.add_argument("--every", type=int, default=1, help="with --run: every k-th checkpoint (and the last)")
     ap.add_argument("--wide", type=int, default=6, help="held-out wide-baseline scenes")
+    ap.add_argument("--wide4", type=int, default=6,
+                    help="the same wide-baseline scenes seen by 4 frames (the path's sweep in 3 steps of up to 60 deg)")
     ap.add_argument("--paths", type=int, default=3, help="held-out orbit/walk/handheld scenes")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--out", required=True, help="output prefix (.json, .md)")
@@ -288,11 +291,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     sets = {}
     if args.wide:
         sets["wide"] = held_out_scenes("wide", args.wide, args.frames)
+    if args.wide4:
+        sets["wide4"] = held_out_scenes("wide4", args.wide4, 4)
     if args.paths:
         sets["paths"] = held_out_scenes("paths", args.paths, args.frames)
     base = baselines(sets)
     result: Dict[str, Any] = {"command": " ".join(sys.argv), "frames": args.frames, "image_hw": [84, 112],
                               "held_out": {"wide": f"random_varied_scene + wide_trajectory, seeds {WIDE_SEED} + i",
+                                           "wide4": "the same scenes and paths with 4 frames",
                                            "paths": f"Scene.random + orbit/walk/handheld, seeds {PATHS_SEED} + 1000 S + i"},
                               "scenes": {k: [s["name"] for s in v] for k, v in sets.items()},
                               "baselines": base, "models": {}, "runs": {}}
