@@ -14,6 +14,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "gpu_check.sh"
@@ -38,6 +39,7 @@ def _xml_counts(path: Path) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU fallback (with CUDA the script runs the CUDA cases)")
 def test_tests_section_on_the_cpu_writes_the_summary(tmp_path):
     """A small real selection (two merge-math claims): CPU cases pass, CUDA and MPS cases skip with the reason."""
     out = tmp_path / "out"
