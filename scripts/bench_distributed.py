@@ -93,7 +93,7 @@ def main() -> None:
     from litevggt import MergeConfig, VGGTConfig
     from litevggt.distributed import run_local
     from litevggt.distributed.costs import ClusterSpec, layer_bytes, plan_bytes
-    from litevggt.merge.plan import count_kept
+    from litevggt.merge import count_kept
 
     cfg = getattr(VGGTConfig, args.arch)(enable_track=False)
     H, W = args.size

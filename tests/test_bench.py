@@ -9,7 +9,7 @@ import pytest
 from litevggt import MergeConfig, VGGTConfig
 from litevggt.bench import run_bench
 from litevggt.costs import MachineRates, forward_cost
-from litevggt.merge.plan import count_kept
+from litevggt.merge import count_kept
 
 
 @pytest.mark.slow  # a benchmark run

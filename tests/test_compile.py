@@ -24,7 +24,7 @@ import litevggt
 from litevggt import VGGT, MergeConfig, VGGTConfig
 from litevggt.layers import RotaryEmbedding2D
 from litevggt.merge import merged_attention
-from litevggt.merge.plan import build_plan
+from litevggt.merge import build_plan
 
 pytestmark = pytest.mark.slow
 
@@ -33,7 +33,7 @@ TOL = dict(atol=1e-5, rtol=1e-5)
 ROPE_CAUSE = ("layers/rope.py: RotaryEmbedding2D.tables sizes its table with int(pos.max()) (a host sync: "
               "Tensor.item() graph break), and forward writes with torch.mul(..., out=<non-contiguous view>) "
               "inside a loop (graph break in a loop: the whole RoPE forward falls back to eager)")
-PLAN_TIMER_CAUSE = ("merge/plan.py: ForwardPlans._build times itself with time.perf_counter() (a graph break; "
+PLAN_TIMER_CAUSE = ("merge/plan.py: ForwardPlans.build times itself with time.perf_counter() (a graph break; "
                     "the resumed frame then guards on the float t0, so the next call recompiles)")
 LAYER_GUARD_CAUSE = ("merge/patch.py MergingBlockMixin.forward: the int attribute _litevggt_layer and "
                      "ForwardPlans.plan_for's `layer in self.stats.tokens_per_layer` (merge/plan.py) are guarded, "

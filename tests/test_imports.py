@@ -88,19 +88,17 @@ def test_the_cycle_finder_finds_a_planted_cycle(tmp_path):
     assert cycles(import_graph(pkg)) == [["litevggt.a", "litevggt.sub.b"]]
 
 
-# Two circles remain after this round (issue 23): the method's official plans and the plan pipeline
-# (ForwardPlans dispatches to merge.official), and VGGT.from_pretrained -> builder -> lite -> VGGT. When
-# they are gone this strict xfail fails, and the marker must go.
-@pytest.mark.xfail(strict=True, reason="two import circles remain: merge.official <-> merge.plan and "
-                   "models.vggt -> builder -> lite -> models.vggt (issue 23)")
+# One circle remains after this round (issue 23): VGGT.from_pretrained -> builder -> lite -> VGGT. When it
+# is gone this strict xfail fails, and the marker must go.
+@pytest.mark.xfail(strict=True, reason="one import circle remains: models.vggt -> builder -> lite -> models.vggt "
+                   "(VGGT.from_pretrained calls the builder; issue 23)")
 def test_no_import_circles():
     assert cycles(import_graph()) == []
 
 
 def test_only_the_known_circles_remain():
     """Until the xfail above is fixed, no new circle may appear."""
-    known = [["litevggt.builder", "litevggt.lite", "litevggt.models.vggt"],
-             ["litevggt.merge.official", "litevggt.merge.plan"]]
+    known = [["litevggt.builder", "litevggt.lite", "litevggt.models.vggt"]]
     assert cycles(import_graph()) == known
 
 
@@ -125,3 +123,12 @@ def test_the_shared_command_line_module_imports_no_command():
     graph = import_graph()
     assert not {d for d in graph["litevggt.runtime"] if d.startswith(("litevggt.cli", "litevggt.train",
                                                                      "litevggt.eval", "litevggt.bench"))}
+
+
+def test_the_plan_pipeline_does_not_know_the_plug_in_methods():
+    """merge/plan.py (ForwardPlans, the built-in methods) imports no plug-in method; merge/methods.py is
+    the one module that maps a method to its planner."""
+    graph = import_graph()
+    assert "litevggt.merge.official" not in graph["litevggt.merge.plan"]
+    users = sorted(m for m, deps in graph.items() if "litevggt.merge.official" in deps)
+    assert users == ["litevggt.merge.methods"], users

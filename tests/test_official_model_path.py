@@ -21,6 +21,7 @@ from safetensors.torch import load_file
 
 from litevggt import MergeConfig
 from litevggt.merge.official import official_projection
+from litevggt.merge import make_plans
 from litevggt.merge.plan import ForwardPlans
 
 DATA = Path(__file__).parent / "data" / "official_litevggt"
@@ -50,13 +51,13 @@ def test_plans_through_the_forward_pipeline_equal_the_official_plans(name, dtype
     cfg = MergeConfig.official(recompute_layers=layers)  # the stored metrics' layers are the plan layers
     # The projection is the official draw (orthogonal_ after manual_seed(0)); its QR runs in LAPACK, whose
     # kernels round differently per processor (within 1e-6, test_projection_is_the_official_draw), so the
-    # stored matrix is handed over as a user can (ForwardPlans(proj=...)) to keep this test exact.
+    # stored matrix is handed over as a user can (make_plans(proj=...)) to keep this test exact.
     proj = d["ga_Pmat"]
     torch.testing.assert_close(official_projection(tokens.shape[-1], cfg.var_proj_dim, seed=0), proj, rtol=0,
                                atol=1e-6)
     # float32 images in both cases: a bf16 model's aggregator gets the user's float32 images (it normalises
     # them in float32, as the official code does) and the heads the bf16 ones
-    plans = ForwardPlans(cfg, images, 14, T, proj=proj)
+    plans = make_plans(cfg, images, 14, T, proj=proj)
     plans.offer_patch_tokens(tokens)  # [B*S, Hp*Wp, C], as the aggregator hands them over
     for layer in range(max(layers) + 1):
         metric = d[f"L{layer}_metric"][None].to(getattr(torch, dtype)) if layer in layers else None
@@ -126,3 +127,13 @@ def test_a_model_runs_the_official_plans_of_its_own_inputs(dtype):
         ref = build_official_plan(scores, seen[f"L{layer}"], T, MergeConfig.official())
         assert torch.equal(stats.plans[layer].assign, ref.assign), layer
         assert torch.equal(stats.plans[layer].partition.kept_idx, ref.partition.kept_idx), layer
+
+
+def test_official_plans_need_their_planner():
+    """ForwardPlans plans the built-in methods only: an official configuration without its planner is
+    refused by name (make_plans hands it over)."""
+    images = torch.rand(1, 2, 3, 28, 28)
+    with pytest.raises(ValueError, match="make_plans"):
+        ForwardPlans(MergeConfig.official(), images, 14, T)
+    assert make_plans(MergeConfig.official(), images, 14, T).planner is not None
+    assert make_plans(MergeConfig(), images, 14, T).planner is None

@@ -16,6 +16,7 @@ from litevggt import LiteVGGT, MergeConfig, VGGT, VGGTConfig, patch
 from litevggt.merge import TokenRole, build_partition, build_plan, count_kept, merge, unmerge
 from litevggt.merge.official import (build_official_plan, normalize_images, official_ga_map, official_ga_parts,
                                      official_projection, projection_for)
+from litevggt.merge import make_plans
 from litevggt.merge.plan import ForwardPlans
 from litevggt.testing import randomize_weights
 
@@ -319,7 +320,7 @@ def test_bad_inputs_give_clear_errors(vectors):
         normalize_images(images[:, :, :2])
     with pytest.raises(TypeError, match="proj must be"):
         projection_for("orthogonal", 64, CFG, torch.device("cpu"))
-    plans = ForwardPlans(CFG, torch.rand(1, 3, 3, 224, 210), 14, T)
+    plans = make_plans(CFG, torch.rand(1, 3, 3, 224, 210), 14, T)
     with pytest.raises(ValueError, match="patch tokens must be"):
         plans.offer_patch_tokens(torch.zeros(3, 239, 64))
 

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 from .config import VGGTConfig
 from .merge import MergeConfig
-from .merge.plan import count_kept
+from .merge.methods import count_kept
 
 # Element passes (reads + writes, in units of one [L, C] tensor) of the memory-bound work of one
 # block, counted op by op for our implementation: norm1 2, qkv output 3, q/k norms 4, RoPE on q and

@@ -34,7 +34,7 @@ import torch
 from .config import VGGTConfig
 from .lowmem import LowMemoryConfig
 from .merge import MergeConfig
-from .merge.plan import count_kept
+from .merge.methods import count_kept
 from .validation import check_int
 
 GIB = 2 ** 30

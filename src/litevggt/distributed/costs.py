@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass
 from ..config import VGGTConfig
 from ..costs import AGGREGATOR_STAGES, StageCost, block_cost, forward_cost
 from ..merge import MergeConfig
-from ..merge.plan import count_kept
+from ..merge.methods import count_kept
 
 
 @dataclass(frozen=True)

@@ -23,18 +23,18 @@ from .plan import (
     accumulation_dtype,
     attention_bias,
     build_partition,
-    build_plan,
-    count_kept,
     match,
     match_chunk_size,
     merge,
     unmerge,
 )
 from .attention import attend_slots, merged_attention
+from .methods import PLANNERS, build_plan, count_kept, make_plans, planner_for
 
 __all__ = [
     "MATCH_SCORE_BUDGET", "METHODS", "MergeConfig", "MethodSpec", "MergePlan", "PlanStats", "Partition", "TokenRole",
     "ForwardPlans", "ForwardStats", "accumulation_dtype", "attend_slots", "attention_bias", "build_partition", "build_plan", "count_kept", "ga_map",
+    "PLANNERS", "make_plans", "planner_for",
     "gradient_map", "make_projection", "match", "match_chunk_size", "merge", "merged_attention",
     "normalize_per_frame", "unmerge", "variance_map",
 ]

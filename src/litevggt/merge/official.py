@@ -57,7 +57,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import MergeConfig
-from .plan import MergePlan, Partition, TokenRole
+from .plan import ForwardPlans, MergePlan, Partition, TokenRole
 
 logger = logging.getLogger(__name__)
 
@@ -393,6 +393,37 @@ def projection_for(proj: torch.Tensor | torch.Generator | None, channels: int, c
     raise TypeError(f"proj must be a Tensor, a torch.Generator or None; got {type(proj).__name__}")
 
 
-__all__ = ["GAMMA", "IMAGENET_MEAN", "IMAGENET_STD", "MERGE_RATIO", "SIMILARITY_CHUNK", "build_official_plan",
+class OfficialPlanner:
+    """The official method as a plug-in of :class:`~litevggt.merge.plan.ForwardPlans` (see
+    :func:`litevggt.merge.make_plans`): the official GA map once per forward, from the images and the
+    patch-embed tokens the aggregator hands over (rounded to bf16, as the official aggregator does,
+    whatever the model's dtype), then the whole official plan at every plan layer."""
+
+    reads_patch_tokens = True  # ForwardPlans keeps the aggregator's patch-embed tokens for build()
+
+    @staticmethod
+    def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: MergeConfig) -> int:
+        return count_kept(num_frames, num_special, grid, cfg)
+
+    @staticmethod
+    def build(plans: "ForwardPlans", metric: torch.Tensor) -> MergePlan:
+        """The plan at a plan layer. ``metric``: [B, N, C] the block's normalised input."""
+        if plans.scores is None:  # once per forward
+            tokens = plans.patch_tokens
+            if tokens is None:
+                tokens = ga_tokens_fallback(metric, plans.S, plans.num_special)
+            # the official aggregator rounds the DINO patch tokens to bf16 before its GA map (aggregator.py:230),
+            # whatever the model's dtype: a float32 model must round them too, or ties and the ranking move
+            tokens = tokens.to(torch.bfloat16)
+            proj = projection_for(plans.proj, tokens.shape[-1], plans.cfg, tokens.device)
+            plans.scores = official_ga_map(normalize_images(plans.images), tokens, proj, plans.cfg,
+                                           patch_size=plans.patch_size)  # [B, S, Hp, Wp] bf16
+            plans.patch_tokens = None
+        return build_official_plan(plans.scores, metric, plans.num_special, plans.cfg)
+
+
+PLANNER = OfficialPlanner()
+
+__all__ = ["OfficialPlanner", "PLANNER", "GAMMA", "IMAGENET_MEAN", "IMAGENET_STD", "MERGE_RATIO", "SIMILARITY_CHUNK", "build_official_plan",
            "count_kept", "ga_tokens_fallback", "normalize_images", "num_protected", "official_ga_map",
            "official_ga_parts", "official_projection", "projection_for"]

@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from .attention import merged_attention
 from .config import MergeConfig
+from .methods import make_plans
 from .plan import ForwardPlans
 
 _CTX_ATTR = "_litevggt_ctx"
@@ -104,7 +105,7 @@ class MergingAggregatorMixin:
         if cfg is None or not cfg.enabled:
             self.last_merge_stats = None
             return super().forward(images, *args, **kwargs)  # type: ignore[misc]
-        ctx = ForwardPlans(cfg, images, _patch_size(self), int(self.patch_start_idx))
+        ctx = make_plans(cfg, images, _patch_size(self), int(self.patch_start_idx))
         blocks = list(self.global_blocks)
         for blk in blocks:
             setattr(blk, _CTX_ATTR, ctx)

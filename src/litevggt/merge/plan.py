@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 from enum import IntEnum
 
 import torch
@@ -232,8 +233,8 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
     that at grid sizes not divisible by the stride the partial cells are smaller, down to 1x1);
     otherwise it is an upper bound and ``Partition.kept_len`` holds the exact count per item. With
     ``protection="anchors_first"`` it is always exact (and the partition needs no host sync).
-    Method ``"none"`` gives ``S * (T + Hp*Wp)``; method ``"official"`` the official slot count
-    (:func:`litevggt.merge.official.count_kept`, duplicated protected slots included).
+    Method ``"none"`` gives ``S * (T + Hp*Wp)``. This counts the built-in methods; a plug-in method
+    (``"official"``) counts its own: :func:`litevggt.merge.count_kept` answers for every method.
 
     Args:
         num_frames: S.
@@ -248,9 +249,8 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
     if not cfg.enabled:
         return S * (T + HW)
     if cfg.spec.official_compatible:
-        from .official import count_kept as official_count_kept
-
-        return official_count_kept(S, T, (Hp, Wp), cfg)
+        raise ValueError("MergeConfig.method 'official' counts its slots in its own module: use "
+                         "litevggt.merge.count_kept")
     sr, sc = cfg.anchor_stride
     cells = math.ceil(Hp / sr) * math.ceil(Wp / sc)
     k = cfg.num_protected(HW)
@@ -618,7 +618,7 @@ class ForwardStats:
 
 class ForwardPlans:
     """The merge plans of one forward pass: the only place plans are built (the adapter and
-    :func:`build_plan` both use it).
+    :func:`litevggt.merge.build_plan` both use it).
 
     GA map -> partition -> matching. The GA map is computed once per forward, at the first plan (the
     Sobel part from the images, the variance part from that layer's normalised patch tokens); the
@@ -627,10 +627,11 @@ class ForwardPlans:
     memoised per layer, so a block recomputed in backward (activation checkpointing) gets the very
     plan of its forward. Plans are built without autograd: they are indices and counts.
 
-    Method ``"official"`` (``MergeConfig.official()``) builds official-compatible plans instead
-    (:mod:`litevggt.merge.official`): the official GA map from the normalised bf16 images and the
-    patch-embed tokens (handed over by the aggregator through :meth:`offer_patch_tokens`), and the
-    whole official plan rebuilt at every plan layer, as the official code does.
+    A method that builds its plans in its own module (a *planner*: ``"official"``,
+    :class:`litevggt.merge.official.OfficialPlanner`) is handed in as ``planner``; this class then only
+    keeps the schedule, the memo and the statistics, and calls ``planner.build(self, metric)`` at plan
+    layers. :func:`litevggt.merge.make_plans` picks the planner of a configuration; nothing here knows
+    which methods exist beyond the built-in ones.
 
     Args:
         cfg: the merge configuration.
@@ -640,13 +641,19 @@ class ForwardPlans:
         proj: the variance projection ([C, d] tensor), a generator for it, or None (seeded from cfg).
         generator: naive's / random matching's generator (CPU); None = seeded from ``cfg.seed``
             when the method draws, and never built otherwise.
+        planner: the method's plug-in (``build(plans, metric) -> MergePlan``; ``reads_patch_tokens``),
+            or None for the built-in methods.
     """
 
     def __init__(self, cfg: MergeConfig, images: torch.Tensor, patch_size: int, num_special: int,
                  proj: torch.Tensor | torch.Generator | None = None,
-                 generator: torch.Generator | None = None) -> None:
+                 generator: torch.Generator | None = None, planner: Any = None) -> None:
         if images.dim() != 5:
             raise ValueError(f"images must be [B, S, 3, H, W]; got {tuple(images.shape)}")
+        if planner is None and cfg.spec.official_compatible:
+            raise ValueError(f"MergeConfig.method {cfg.method!r} builds its plans in its own module: make the plans "
+                             "with litevggt.merge.make_plans(cfg, images, patch_size, num_special)")
+        self.planner = planner
         B, S, _, H, W = images.shape
         self.cfg = cfg
         self.images = images
@@ -672,7 +679,7 @@ class ForwardPlans:
         Args:
             tokens: [B*S, Hp*Wp, C] or [B, S, Hp*Wp, C].
         """
-        if not self.cfg.spec.official_compatible or self.scores is not None:
+        if not getattr(self.planner, "reads_patch_tokens", False) or self.scores is not None:
             return
         HW = self.grid[0] * self.grid[1]
         if tokens.dim() not in (3, 4) or tokens.numel() != self.B * self.S * HW * tokens.shape[-1]:
@@ -680,7 +687,8 @@ class ForwardPlans:
                              f"Hp*Wp={self.grid[0]}*{self.grid[1]}; got {tuple(tokens.shape)}")
         self.patch_tokens = tokens.detach().reshape(self.B, self.S, HW, tokens.shape[-1])  # [B, S, Hp*Wp, C]
 
-    def _check_metric(self, metric: torch.Tensor) -> None:
+    def check_metric(self, metric: torch.Tensor) -> None:
+        """Refuse a metric whose shape does not fit the images (ValueError naming both)."""
         P = self.num_special + self.grid[0] * self.grid[1]
         if metric.dim() != 3 or metric.shape[0] != self.B or metric.shape[1] != self.S * P:
             raise ValueError(f"x {tuple(metric.shape)} does not match images {tuple(self.images.shape)}: expected "
@@ -705,9 +713,9 @@ class ForwardPlans:
         if layer in self.stats.tokens_per_layer:  # recomputation in backward: the same plan
             return self._recall(layer)
         if self.needs_metric(layer):
-            self._check_metric(metric)
+            self.check_metric(metric)
             with torch.no_grad():
-                self.current = self._build(metric)
+                self.current = self.build(metric)
             self.stats.plan_layers.append(layer)
             self.stats.plans[layer] = self.current
         self._slots[layer] = self.stats.plan_layers[-1]
@@ -717,13 +725,15 @@ class ForwardPlans:
     def _recall(self, layer: int) -> MergePlan:
         return self.stats.plans[self._slots[layer]]
 
-    def _build(self, metric: torch.Tensor) -> MergePlan:
+    def build(self, metric: torch.Tensor) -> MergePlan:
+        """A new plan from ``metric`` [B, N, C] now (no schedule, no memo): :meth:`plan_for` and
+        :func:`litevggt.merge.build_plan` call it."""
         cfg = self.cfg
         t0 = time.perf_counter()
         B, N, C = metric.shape
         Hp, Wp = self.grid
-        if cfg.spec.official_compatible:
-            plan = self._build_official(metric)
+        if self.planner is not None:
+            plan = self.planner.build(self, metric)
             self.stats.plan_time_s += time.perf_counter() - t0
             return plan
         if cfg.uses_scores and self.scores is None:  # once per forward
@@ -735,54 +745,3 @@ class ForwardPlans:
         plan = match(self.partition, metric, cfg, self.generator)
         self.stats.plan_time_s += time.perf_counter() - t0
         return plan
-
-    def _build_official(self, metric: torch.Tensor) -> MergePlan:
-        from . import official
-
-        if self.scores is None:  # once per forward
-            tokens = self.patch_tokens
-            if tokens is None:
-                tokens = official.ga_tokens_fallback(metric, self.S, self.num_special)
-            # the official aggregator rounds the DINO patch tokens to bf16 before its GA map (aggregator.py:230),
-            # whatever the model's dtype: a float32 model must round them too, or ties and the ranking move
-            tokens = tokens.to(torch.bfloat16)
-            proj = official.projection_for(self.proj, tokens.shape[-1], self.cfg, tokens.device)
-            self.scores = official.official_ga_map(official.normalize_images(self.images), tokens, proj, self.cfg,
-                                                   patch_size=self.patch_size)  # [B, S, Hp, Wp] bf16
-            self.patch_tokens = None
-        return official.build_official_plan(self.scores, metric, self.num_special, self.cfg)
-
-
-def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_size: int,
-               cfg: MergeConfig, *, metric: torch.Tensor | None = None,
-               proj: torch.Tensor | torch.Generator | None = None,
-               generator: torch.Generator | None = None) -> MergePlan:
-    """One plan from one layer's global-attention input: :class:`ForwardPlans` at its first plan layer.
-
-    Args:
-        x: [B, N, C] tokens, ``N = S * (T + Hp*Wp)``; their patch tokens feed the variance map.
-        images: [B, S, 3, H, W] in [0, 1]; the patch grid is ``(H // patch_size, W // patch_size)``.
-        num_special: T.
-        patch_size: pixels per patch side.
-        cfg: merge configuration (not ``"none"``).
-        metric: [B, N, C'] features for the cosine matching; None = ``x``.
-        proj: variance projection (see `ga_map`).
-        generator: naive's anchor generator (see `build_partition`).
-    """
-    if x.dim() != 3:
-        raise ValueError(f"x must be [B, N, C]; got {tuple(x.shape)}")
-    if not cfg.enabled:
-        raise ValueError("MergeConfig.method 'none' builds no plan; got method='none'")
-    plans = ForwardPlans(cfg, images, patch_size, num_special, proj=proj, generator=generator)
-    plans._check_metric(x)
-    if metric is not None and (metric.dim() != 3 or metric.shape[:2] != x.shape[:2]):
-        raise ValueError(f"metric must be [B, N, C'] like x {tuple(x.shape[:2])}; got {tuple(metric.shape)}")
-    with torch.no_grad():
-        if cfg.spec.official_compatible:  # the official GA map reads x's patch tokens here
-            B, N, C = x.shape
-            plans.offer_patch_tokens(x.view(B, plans.S, -1, C)[:, :, num_special:])
-        elif cfg.uses_scores:
-            B, N, C = x.shape
-            plans.scores = ga_map(images, x.view(B, plans.S, -1, C)[:, :, num_special:], cfg, proj,
-                                  patch_size=patch_size)
-        return plans._build(x if metric is None else metric)

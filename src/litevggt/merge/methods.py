@@ -1,0 +1,81 @@
+"""Which module builds a method's plans: the one place that maps a :class:`MergeConfig` to its planner.
+
+The built-in methods (``"ga"``, ``"naive"``, ``"none"``) are planned by
+:class:`~litevggt.merge.plan.ForwardPlans` itself; a plug-in method brings a planner object
+(``build(plans, metric)``, ``count_kept(S, T, grid, cfg)``, ``reads_patch_tokens``) from its own
+module, and is registered in :data:`PLANNERS` by the name of its :class:`MethodSpec` flag. Everything
+else (the adapter, the cost models, the tests) asks this module: :func:`make_plans`,
+:func:`count_kept`, :func:`build_plan`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from . import official
+from .config import MergeConfig
+from .ga import ga_map
+from .plan import ForwardPlans, MergePlan
+from .plan import count_kept as builtin_count_kept
+
+__all__ = ["PLANNERS", "planner_for", "make_plans", "count_kept", "build_plan"]
+
+#: method name -> its planner (the methods planned by ForwardPlans itself are not listed)
+PLANNERS: dict[str, Any] = {"official": official.PLANNER}
+
+
+def planner_for(cfg: MergeConfig) -> Any:
+    """The planner of ``cfg.method``, or None for a method that ForwardPlans plans itself."""
+    return PLANNERS.get(cfg.method)
+
+
+def make_plans(cfg: MergeConfig, images: torch.Tensor, patch_size: int, num_special: int,
+               proj: torch.Tensor | torch.Generator | None = None,
+               generator: torch.Generator | None = None) -> ForwardPlans:
+    """The :class:`ForwardPlans` of one forward with the configuration's planner (see ForwardPlans)."""
+    return ForwardPlans(cfg, images, patch_size, num_special, proj=proj, generator=generator,
+                        planner=planner_for(cfg))
+
+
+def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: MergeConfig) -> int:
+    """Tokens entering global attention per scene at a merged layer, for every method (see
+    :func:`litevggt.merge.plan.count_kept` for the built-in ones)."""
+    planner = planner_for(cfg) if cfg.enabled else None
+    if planner is not None:
+        return planner.count_kept(num_frames, num_special, grid, cfg)
+    return builtin_count_kept(num_frames, num_special, grid, cfg)
+
+
+def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_size: int,
+               cfg: MergeConfig, *, metric: torch.Tensor | None = None,
+               proj: torch.Tensor | torch.Generator | None = None,
+               generator: torch.Generator | None = None) -> MergePlan:
+    """One plan from one layer's global-attention input: :class:`ForwardPlans` at its first plan layer.
+
+    Args:
+        x: [B, N, C] tokens, ``N = S * (T + Hp*Wp)``; their patch tokens feed the variance map.
+        images: [B, S, 3, H, W] in [0, 1]; the patch grid is ``(H // patch_size, W // patch_size)``.
+        num_special: T.
+        patch_size: pixels per patch side.
+        cfg: merge configuration (not ``"none"``).
+        metric: [B, N, C'] features for the cosine matching; None = ``x``.
+        proj: variance projection (see `ga_map`).
+        generator: naive's anchor generator (see `build_partition`).
+    """
+    if x.dim() != 3:
+        raise ValueError(f"x must be [B, N, C]; got {tuple(x.shape)}")
+    if not cfg.enabled:
+        raise ValueError("MergeConfig.method 'none' builds no plan; got method='none'")
+    plans = make_plans(cfg, images, patch_size, num_special, proj=proj, generator=generator)
+    plans.check_metric(x)
+    if metric is not None and (metric.dim() != 3 or metric.shape[:2] != x.shape[:2]):
+        raise ValueError(f"metric must be [B, N, C'] like x {tuple(x.shape[:2])}; got {tuple(metric.shape)}")
+    with torch.no_grad():
+        B, N, C = x.shape
+        plans.offer_patch_tokens(x.view(B, plans.S, -1, C)[:, :, num_special:])  # kept if the planner reads them
+        if plans.planner is None and cfg.uses_scores:
+            plans.scores = ga_map(images, x.view(B, plans.S, -1, C)[:, :, num_special:], cfg, proj,
+                                  patch_size=patch_size)
+        return plans.build(x if metric is None else metric)
