@@ -32,6 +32,7 @@ from litevggt.merge import match, merged_attention
 from litevggt.testing import randomize_weights
 
 DEPTH = 4
+BF16_FORMS = 2e-2  # relative L2 of a merged attention under bf16 autocast (test_..._under_bf16_autocast)
 
 
 def _model(seed=0, device="cpu"):
@@ -242,3 +243,42 @@ def test_merged_attention_bias_forms_equal_the_reference(size_weighted, device):
             torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5, msg=lambda m: f"layer {L} {mode}: {m}")
         torch.testing.assert_close(forms["channel"], forms["mask"], rtol=1e-5, atol=1e-6)
         assert (other - ref).abs().max() > 1e-4, f"layer {L}: the size bias changed nothing"
+
+
+def test_merged_attention_bias_forms_under_bf16_autocast(device):
+    """The size-weighted bias under bf16 autocast, the precision the CLI runs on CUDA, where SDPA may pick
+    a flash kernel for the mask-free channel form (float32 never does). Both forms, against the float32
+    loop reference: relative L2 <= 2e-2 (bf16's unit roundoff is 3.9e-3; q, k, v, the bias channel and the
+    output are each rounded once; measured with CPU autocast: <= 4.9e-3 against the reference, 2.9e-3 between
+    the forms: 4x margin), and against each other <= 2e-2. A wrong or missing bias moves it by > 1e-1."""
+    if device.type == "mps":
+        pytest.skip("bf16 autocast on MPS is not a path the library uses (the CLI runs float32 there)")
+    merge = MergeConfig.paper(protect_ratio=0.3, recompute_layers=(0, 2), size_weighted=True)
+    model = LiteVGGT.from_vggt(_model(device=device), merge=merge)
+    images = torch.rand(2, 5, 3, 70, 56, generator=torch.Generator().manual_seed(1)).to(device)
+    seen, hooks = _capture(model)
+    try:
+        with torch.no_grad():
+            model(images)
+    finally:
+        for hk in hooks:
+            hk.remove()
+    plans = model.aggregator.last_merge_stats.plans
+    assert any(p.partition.padded for p in plans.values())
+
+    def rel(a, b):
+        return float((a.float() - b.float()).norm() / b.float().norm())
+
+    for L, plan in plans.items():
+        attn = model.aggregator.global_blocks[L].attn
+        with torch.no_grad():
+            y = model.aggregator.global_blocks[L].norm1(seen[L]["x"])
+            pos = seen[L]["pos"]
+            ref = reference_attention(attn, y, pos, plan, True)
+            assert rel(reference_attention(attn, y, pos, plan, False), ref) > 5 * BF16_FORMS  # the bound tells
+            with torch.autocast(device.type, dtype=torch.bfloat16):
+                forms = {mode: merged_attention(attn, y, pos, plan, True, mode) for mode in ("mask", "channel")}
+        for mode, got in forms.items():
+            assert torch.isfinite(got).all(), (L, mode)
+            assert rel(got, ref) <= BF16_FORMS, (L, mode, rel(got, ref))
+        assert rel(forms["channel"], forms["mask"]) <= BF16_FORMS, (L, rel(forms["channel"], forms["mask"]))
