@@ -63,10 +63,10 @@ def check_images(images: object, patch_size: int, name: str = "images", check_ra
     if H % patch_size or W % patch_size or H == 0 or W == 0:
         raise ValueError(f"{expected}; got H={H}, W={W} in shape {tuple(images.shape)}")
     if check_range:
-        x = images.detach()  # no autograd, so no warning for inputs with requires_grad
-        if not torch.isfinite(x).all():
+        # one host synchronisation: min and max together (NaN propagates to both, inf to one of them)
+        lo, hi = torch.stack(torch.aminmax(images.detach().reshape(-1))).float().tolist()
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             raise ValueError(f"{name} contains NaN or inf values")
-        lo, hi = float(x.min()), float(x.max())
         if lo < -1e-3 or hi > 1 + 1e-3:
             raise ValueError(f"{name} must be RGB in [0, 1] (divide uint8 images by 255); got values in [{lo:.3g}, {hi:.3g}]")
     return images
