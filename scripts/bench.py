@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark the paper's variants side by side (see `litevggt.bench` and README "Performance")."""
+"""Benchmark the paper's variants side by side (see `litevggt.bench` and docs/performance.md)."""
 import sys
 
 from litevggt.bench import main

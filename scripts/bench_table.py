@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Print the Markdown tables of a benchmark JSON written by scripts/bench.py (for the README)."""
+"""Print the Markdown tables of a benchmark JSON written by scripts/bench.py (for docs/performance.md)."""
 import json
 import sys
 

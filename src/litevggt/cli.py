@@ -345,7 +345,7 @@ def output_bytes(S: int, H: int, W: int, conf_threshold: float, sparse_per_frame
 
 # ---------------------------------------------------------------------------------------- reconstruct
 def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
-    """Check everything that can be checked, run the model, write the result set (see the README)."""
+    """Check everything that can be checked, run the model, write the result set (see docs/command-line.md)."""
     import torch
 
     from . import __version__

@@ -160,7 +160,7 @@ def predict(cfg: VGGTConfig, frames: int, height: int, width: int, ranks: int, m
 
 def speedup_table(cfg: VGGTConfig, height: int = 392, width: int = 518, frames=(1000, 5000, 10000),
                   ranks=(2, 4, 8), spec: ClusterSpec | None = None) -> list[dict]:
-    """Predicted speedups over one device for VGGT* and LiteVGGT (``MergeConfig()``), as README rows."""
+    """Predicted speedups over one device for VGGT* and LiteVGGT (``MergeConfig()``), as the rows of docs/multi-gpu.md."""
     rows = []
     for name, merge in (("VGGT*", None), ("LiteVGGT", MergeConfig())):
         for S in frames:

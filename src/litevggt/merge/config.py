@@ -97,7 +97,7 @@ class MergeConfig:
             ``protect_ratio`` GA tokens among the others; every frame keeps exactly
             ``k + cells`` tokens, known on the host (no padding, no sync; CUDA-graph and
             compile friendly). The default: its fidelity equals the paper's order within noise
-            (README, "Constant-size plans"); ``MergeConfig.paper()`` gives the paper's order.
+            (docs/performance.md, "Constant-size plans"); ``MergeConfig.paper()`` gives the paper's order.
         frame_window: experiment beyond the paper: a source may only merge into destinations of
             frames within +-window of its own frame, frame 0 always allowed. ``None`` = all frames.
     """

@@ -4,7 +4,7 @@
 token, vectorised over all B*S frames. Scores only rank tokens, so every map here is computed in at
 least float32 (half-precision inputs give float32 maps) and follows the inputs' device.
 
-Differences from the official code, on purpose (the full list, plans included, is in the README,
+Differences from the official code, on purpose (the full list, plans included, is in docs/performance.md,
 "Official-compatible plans"; :mod:`litevggt.merge.official` reproduces the official map):
 - Sobel borders use edge-replicate padding of the gradient (zero padding invents edges along the
   image border, so protection piled up there); see `gradient_map`.
