@@ -6,7 +6,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import signal
 import subprocess
 import sys
 import textwrap
@@ -17,7 +16,6 @@ import numpy as np
 import pytest
 
 import litevggt.cli as cli
-from litevggt.cli import main
 
 from conftest import optional_import, run_cli as run
 from litevggt.io import read_cameras_json, read_colmap_model

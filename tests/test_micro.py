@@ -8,7 +8,6 @@ not tuned to pass: see each assertion.
 from __future__ import annotations
 
 import hashlib
-import json
 
 import numpy as np
 import pytest

@@ -17,7 +17,6 @@ from litevggt.merge import TokenRole, build_partition, build_plan, count_kept, m
 from litevggt.merge.official import (build_official_plan, normalize_images, official_ga_map, official_ga_parts,
                                      official_projection, projection_for)
 from litevggt.merge import make_plans
-from litevggt.merge.plan import ForwardPlans
 from litevggt.testing import randomize_weights
 
 DATA = Path(__file__).parent / "data" / "official_litevggt"

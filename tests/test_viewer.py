@@ -1,6 +1,5 @@
 """``litevggt view``: the folder check, the scene it serves, and a real browser (headless Chromium) showing it."""
 
-import json
 import os
 import shutil
 import socket

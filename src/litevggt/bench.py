@@ -446,7 +446,6 @@ def plot_results(record: dict, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
 
     from .runtime import OneLineParser
 

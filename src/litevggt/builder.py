@@ -7,11 +7,10 @@ on implicitly: ``fp8="off"`` is the default everywhere.
 
 from __future__ import annotations
 
-import os
-from typing import Any, Mapping
+from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from .config import VGGTConfig
 from .merge import MergeConfig

@@ -19,7 +19,7 @@ import stat
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -349,7 +349,6 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     import torch
 
     from . import __version__
-    from .checkpoint import CheckpointError, resolve_source
     from .merge import MergeConfig
     from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri

@@ -24,7 +24,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -154,7 +154,6 @@ def load_result(folder, max_points: int = 300_000, seed: int = 0) -> ViewerData:
     except ValueError as e:
         raise NotAResult(str(e)) from None
     names = cams["names"]
-    S = len(names)
     extra = cams["frames_extra"]
     stems = unique_stems(names)
     depth, conf, images = [], [], []

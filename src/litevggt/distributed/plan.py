@@ -162,7 +162,7 @@ def build_shard_plan(part: Partition, metric: torch.Tensor, shard: FrameShard, c
         generator: the forward's generator (random matching), consumed as a single process does.
         comm: the collectives (logged under ``layer``).
     """
-    B, N, K = part.batch_size, part.num_tokens, part.num_slots
+    B, K = part.batch_size, part.num_slots
     S, P = part.num_frames, part.tokens_per_frame
     R, me = shard.world_size, shard.rank
     starts = shard.starts

@@ -51,7 +51,6 @@ merging (the frame-0 duplicates only).
 from __future__ import annotations
 
 import logging
-import math
 
 import torch
 import torch.nn.functional as F

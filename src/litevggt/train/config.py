@@ -471,7 +471,7 @@ class TrainConfig:
                 return VGGTConfig.preset(spec)
             p = Path(spec)
             if not p.is_file():
-                raise ValueError(f"is neither a preset (vggt-1b, tiny) nor a JSON file")
+                raise ValueError("is neither a preset (vggt-1b, tiny) nor a JSON file")
             data = json.loads(p.read_text(encoding="utf-8"))
             return VGGTConfig.from_upstream(data) if isinstance(data, Mapping) and "modules" in data \
                 else VGGTConfig.from_dict(data)
