@@ -35,11 +35,6 @@ ROPE_CAUSE = ("layers/rope.py: RotaryEmbedding2D.tables sizes its table with int
               "inside a loop (graph break in a loop: the whole RoPE forward falls back to eager)")
 PLAN_TIMER_CAUSE = ("merge/plan.py: ForwardPlans.build times itself with time.perf_counter() (a graph break; "
                     "the resumed frame then guards on the float t0, so the next call recompiles)")
-LAYER_GUARD_CAUSE = ("merge/patch.py MergingBlockMixin.forward: the int attribute _litevggt_layer and "
-                     "ForwardPlans.plan_for's `layer in self.stats.tokens_per_layer` (merge/plan.py) are guarded, "
-                     "so the block forward recompiles once per global layer and past "
-                     "torch._dynamo.config.recompile_limit (8) the remaining global blocks run eagerly")
-
 
 @pytest.fixture(scope="module", autouse=True)
 def inductor() -> None:
@@ -123,17 +118,36 @@ def test_compiled_aggregator_does_not_recompile_for_new_images(name):
     _assert_outputs_close(ref[0], out[0])
 
 
-@pytest.mark.xfail(strict=True, raises=torch._dynamo.exc.FailOnRecompileLimitHit, reason=LAYER_GUARD_CAUSE)
-def test_lite_aggregator_deeper_than_the_recompile_limit_compiles_every_global_block():
-    """12 global layers (the bench CPU preset's depth). Dynamo only (backend "eager"): the limit is
-    dynamo's, whatever the backend, and this keeps the test quick."""
+def test_a_24_global_block_lite_aggregator_compiles_to_a_few_graphs_without_recompiling():
+    """24 global layers (VGGT-1B's depth), three times dynamo's default recompile limit (8). The block
+    forward does not read its layer index (merge.patch.block_plan does, outside the graph), so every
+    frame and global block reuses the graphs of the first: the graph count is independent of depth,
+    a second call with new images compiles nothing, and the outputs equal eager's. Dynamo only (backend
+    "eager" with a counter): the limit is dynamo's, whatever the backend."""
+    graphs = []
+
+    def counting(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
     torch.manual_seed(0)
-    cfg = VGGTConfig.tiny(depth=12, intermediate_layer_idx=(2, 5, 8, 11), enable_track=False)
+    cfg = VGGTConfig.tiny(depth=24, intermediate_layer_idx=(4, 11, 17, 23), enable_track=False)
     agg = litevggt.LiteVGGT(cfg, merge=MergeConfig()).eval().aggregator
     torch._dynamo.reset()
-    compiled = torch.compile(agg, backend="eager")
+    compiled = torch.compile(agg, backend=counting)
     with torch.no_grad(), torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
-        compiled(_images(0))
+        out = compiled(_images(0))
+        first = len(graphs)
+        with torch.compiler.set_stance("fail_on_recompile"):
+            out1 = compiled(_images(1))
+        ref, ref1 = agg(_images(0)), agg(_images(1))
+    # graphs: the aggregator up to its first block, a frame block, the global block before and after the
+    # plan (plan building is a graph break), and what follows the loop; not one per layer
+    assert first <= 6, f"{first} graphs for 24 layers"
+    assert len(graphs) == first  # the second call compiled nothing (fail_on_recompile would have raised)
+    _assert_outputs_close(ref[0], out[0])
+    _assert_outputs_close(ref1[0], out1[0])
+    assert agg.last_merge_stats is not None and len(agg.last_merge_stats.plan_layers) == 4
 
 
 # ------------------------------------------------------------------ one global block, fixed plan, fullgraph

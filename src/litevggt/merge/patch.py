@@ -62,6 +62,18 @@ def plan_for(ctx: ForwardPlans, layer: int, metric: Tensor):
     return ctx.plan_for(layer, metric)
 
 
+@torch.compiler.disable
+def block_plan(block: nn.Module, ctx: ForwardPlans, metric: Tensor):
+    """The plan of a global block in this forward (None where its layer does not merge).
+
+    The block's layer index is read here, outside any compiled graph: compiled code never sees it, so
+    every global block shares one graph (a layer index read in the block's forward is a guard, and the
+    forward recompiled once per layer, past dynamo's recompile limit at 8 layers).
+    """
+    layer = getattr(block, _LAYER_ATTR, 0)
+    return ctx.plan_for(layer, metric) if ctx.cfg.merges_at(layer) else None
+
+
 class MergingBlockMixin:
     """A global block whose attention runs over merged tokens.
 
@@ -76,7 +88,6 @@ class MergingBlockMixin:
 
     def forward(self, x: Tensor, pos: Tensor | None = None, *args: Any, **kwargs: Any) -> Tensor:
         ctx: ForwardPlans | None = getattr(self, _CTX_ATTR, None)
-        layer = getattr(self, _LAYER_ATTR, 0)
         if ctx is None:
             # Activation checkpointing (torch.utils.checkpoint, non-reentrant: upstream's aggregator and
             # ours) calls the block again in backward, after the aggregator's forward has dropped the
@@ -84,10 +95,12 @@ class MergingBlockMixin:
             ctx = _recompute_context(self, x)
         elif torch.is_grad_enabled():
             _remember_context(self, x, ctx)
-        if ctx is None or args or kwargs or not ctx.cfg.merges_at(layer):
+        if ctx is None or args or kwargs:
             return super().forward(x, pos, *args, **kwargs)  # type: ignore[misc]
         y = self.norm1(x)  # [B, N, C]
-        plan = plan_for(ctx, layer, y)
+        plan = block_plan(self, ctx, y)
+        if plan is None:  # this layer attends over all tokens (before start_layer)
+            return super().forward(x, pos)  # type: ignore[misc]
         x = x + self.ls1(merged_attention(self.attn, y, pos, plan, ctx.cfg.size_weighted, ctx.cfg.size_weighted_mode))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
