@@ -45,14 +45,13 @@ def load(source: Any, *, merge: MergeConfig | None = None, config: VGGTConfig | 
         raise TypeError(f"merge must be a MergeConfig or None; got {type(merge).__name__}")
     from .weights import is_shipped, shipped_config
 
-    if isinstance(config, str):
-        config = VGGTConfig.preset(config)
-    if config is None and is_shipped(source):  # "micro", "micro-lite": their own architecture
-        config = shipped_config(source)
+    arch: VGGTConfig | None = VGGTConfig.preset(config) if isinstance(config, str) else config
+    if arch is None and is_shipped(source):  # "micro", "micro-lite": their own architecture
+        arch = shipped_config(source)
     cls = VGGT if merge is None else LiteVGGT
     kwargs = {} if merge is None else {"merge": merge}
     if isinstance(source, nn.Module):
-        model = _from_module(cls, source, config, kwargs)
+        model = _from_module(cls, source, arch, kwargs)
     else:
         from .checkpoint import check_checkpoint, load_into, read_checkpoint
 
@@ -60,8 +59,8 @@ def load(source: Any, *, merge: MergeConfig | None = None, config: VGGTConfig | 
         # missing, unreadable or mismatched checkpoint is reported before a (possibly 1B) model is built
         raw = read_checkpoint(source, map_location=map_location)
         with torch.device("meta"):
-            check_checkpoint(cls(config, **kwargs), raw, strict=strict)
-        model = cls(config, **kwargs)
+            check_checkpoint(cls(arch, **kwargs), raw, strict=strict)
+        model = cls(arch, **kwargs)
         load_into(model, raw, strict=strict, map_location=map_location)
     return _finish(model, device, fp8)
 

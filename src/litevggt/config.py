@@ -191,7 +191,7 @@ class VGGTConfig:
     @classmethod
     def tiny(cls, **overrides: Any) -> "VGGTConfig":
         """A ~1.3M-parameter random-weight model (the parity vectors' architecture) for CPU tests."""
-        base = dict(
+        base: dict[str, Any] = dict(
             img_size=56, embed_dim=64, depth=4, num_heads=2, intermediate_layer_idx=(0, 1, 2, 3),
             dino=DinoConfig(img_size=56, embed_dim=64, depth=2, num_heads=2),
             camera=CameraHeadConfig(trunk_depth=2, num_heads=2),
@@ -205,7 +205,7 @@ class VGGTConfig:
     @classmethod
     def micro(cls, **overrides: Any) -> "VGGTConfig":
         """The ~4M-parameter model of the shipped ``micro`` checkpoint (112 px; ``configs/train-micro.json``)."""
-        base = dict(
+        base: dict[str, Any] = dict(
             img_size=112, embed_dim=112, depth=6, num_heads=4, intermediate_layer_idx=(1, 3, 4, 5),
             dino=DinoConfig(img_size=112, embed_dim=112, depth=3, num_heads=4),
             camera=CameraHeadConfig(trunk_depth=2, num_heads=4),

@@ -102,5 +102,5 @@ class LiteVGGT(VGGT):
         """
         from .builder import load
 
-        return load(source, merge=MergeConfig() if merge is None else merge, config=config, strict=strict,
+        return load(source,  # type: ignore[return-value]  # load returns the class its merge argument selects merge=MergeConfig() if merge is None else merge, config=config, strict=strict,
                     device=device, fp8=fp8)

@@ -160,7 +160,7 @@ def exit_code(exc: BaseException, prog: str, *, debug: bool = False, usage: Tupl
         signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
         note = f"; {interrupted}" if interrupted else ""
         print(f"{prog}: interrupted by {signal.Signals(signum).name}{note}", file=sys.stderr)
-        return SIGNAL_EXIT_CODES.get(signum, 130)
+        return SIGNAL_EXIT_CODES.get(signal.Signals(signum), 130)
     if debug:  # the traceback first; the one line and the exit code stay what they are without --debug
         traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
     if isinstance(exc, USAGE_ERRORS + tuple(usage)):

@@ -252,7 +252,8 @@ class MergeConfig:
     @classmethod
     def every_layer(cls, **overrides: Any) -> "MergeConfig":
         """GA merging with no plan cache: a fresh plan at every merged layer."""
-        return cls(**{"recompute_layers": None, **overrides})
+        kwargs: dict[str, Any] = {"recompute_layers": None, **overrides}
+        return cls(**kwargs)
 
     @classmethod
     def once(cls, **overrides: Any) -> "MergeConfig":
@@ -272,7 +273,7 @@ class MergeConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "MergeConfig":
-        presets = {"default": cls, "paper": cls.paper, "official": cls.official, "every_layer": cls.every_layer,
+        presets: dict[str, Any] = {"default": cls, "paper": cls.paper, "official": cls.official, "every_layer": cls.every_layer,
                    "once": cls.once, "naive": cls.naive, "none": cls.none}
         if name not in presets:
             raise ValueError(f"unknown merge preset {name!r}; expected one of {sorted(presets)}")
