@@ -60,10 +60,6 @@ class VGGT(nn.Module):
             setattr(self, name, head)
 
     # ------------------------------------------------------------------ forward
-    def run_aggregator(self, images: Tensor, **kwargs: Any) -> tuple[list[Tensor | None], int]:
-        """Hook for subclasses (LiteVGGT) that change how the aggregator runs."""
-        return self.aggregator(images, **kwargs)
-
     def forward(self, images: Tensor, query_points: Tensor | None = None,
                 keep_all_layers: bool | None = None) -> dict[str, Any]:
         """Args:
@@ -96,8 +92,8 @@ class VGGT(nn.Module):
     def _forward(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None,
                  trunk_images: Tensor | None = None) -> dict[str, Any]:
         """``trunk_images``: what the aggregator gets (default ``images``; float32 for a 16-bit model)."""
-        tokens, psi = self.run_aggregator(images if trunk_images is None else trunk_images,
-                                          keep_all_layers=keep_all_layers)
+        tokens, psi = self.aggregator(images if trunk_images is None else trunk_images,
+                                      keep_all_layers=keep_all_layers)
         lm = self.low_memory
         chunk = self.config.frames_chunk_size if lm is None or lm.head_chunk is None else lm.head_chunk
         out_dev = torch.device("cpu") if lm is not None and lm.offload_outputs else None
@@ -140,7 +136,7 @@ class VGGT(nn.Module):
 
         Off by default. Inference only (the forward refuses with autograd enabled). In float32 the
         outputs equal the normal forward's within 1e-5 (relative). See :mod:`litevggt.lowmem`;
-        :func:`litevggt.costs.plan_low_memory` picks settings that fit a memory budget.
+        :func:`litevggt.memory.plan_low_memory` picks settings that fit a memory budget.
 
         Args:
             config: a :class:`~litevggt.lowmem.LowMemoryConfig`, or None to build one from ``kwargs``
