@@ -1,8 +1,10 @@
 """Parity of DPTHead and TrackHead with vectors computed by upstream VGGT (tiny configuration).
 
 The heads are fed the stored aggregator outputs and images of each case; their outputs must match
-the stored model outputs. Tolerance: ``rtol = atol = 1e-5`` (float32, CPU), the README's
-recommendation (15x the observed 1-vs-4-thread noise); in practice the match is bit-exact.
+the stored model outputs. Tolerance: ``rtol = atol = 5e-5`` (float32, CPU), as tests/test_parity.py: the
+vectors' README recommends 1e-5 (15x the 1-vs-4-thread noise it saw), but with one thread here the track
+head's vis is already 1.2x that (1.1x with the generic x86 kernels as well), every other output within 1e-5;
+5e-5 leaves 4x (README, "Numerical portability"). Bit-exact on some machines; not asserted.
 On CUDA / MPS (float32, TF32 off): ``rtol = atol = 1e-3``, the tolerance of tests/test_parity.py and
 its reasoning (GPU kernels sum in other orders; float32's own error on these outputs, measured as a
 float64 forward's distance from the vectors, is <= 1.3e-4).
@@ -26,7 +28,7 @@ DATA = Path(__file__).parent / "data"
 MANIFEST = Path(__file__).resolve().parent / "data" / "vggt1b_params.tsv"  # copied from the shared vectors
 CASES = ("sq", "rect", "b2", "single", "chunk")
 TRACK_CASES = ("sq", "rect", "b2", "single")  # the chunk case has no queries
-RTOL = ATOL = 1e-5
+RTOL = ATOL = 5e-5  # float32 on the CPU, any kernels and thread count: see the module docstring
 DEVICE_TOL = 1e-3  # float32 off the CPU (TF32 off): see the module docstring
 PATCH_START_IDX = 5
 

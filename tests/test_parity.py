@@ -1,7 +1,13 @@
 """Parity with the upstream code: every stored output of every case, float32, on every device.
 
-Tolerance on the CPU: rtol = atol = 1e-5 (the vectors' README recommendation, 15x the thread-count
-noise); the aggregator tokens and camera outputs are in fact bit-identical here.
+Tolerance on the CPU: rtol = atol = 5e-5. The vectors' README recommends 1e-5 (15x the 1-vs-4-thread noise
+it saw), but the CPU kernels' summation orders depend on the processor and the thread count: across the
+kernel and thread variations of README's "Numerical portability" (AMD EPYC, AVX2), the worst deviation is
+1.7x the 1e-5 tolerance on vis (the track head's sigmoid output: 1.2x with one thread alone, 1.7x with one
+thread and the generic x86 kernels of MKL / oneDNN / ATen) and at most 0.74x on every other output. 5e-5
+leaves 3x over the worst, is 20x tighter than the GPU tolerance below, and is still below float32's own
+error on vis (1.3e-4 from the exact result). The aggregator tokens and camera outputs were bit-identical
+on some machines; that is not asserted.
 
 On CUDA / MPS (float32, TF32 off, see conftest.strict_fp32): rtol = atol = 1e-3. The vectors were made
 on a CPU; GPU kernels sum in other orders (blocked GEMMs, split reductions, fused attention), so the
@@ -23,7 +29,7 @@ import torch
 
 from conftest import CASES, load_case, to_device
 
-TOL = dict(rtol=1e-5, atol=1e-5)
+TOL = dict(rtol=5e-5, atol=5e-5)  # float32 on the CPU, any kernels and thread count: see the module docstring
 DEVICE_TOL = dict(rtol=1e-3, atol=1e-3)  # float32 on CUDA / MPS, TF32 off: see the module docstring
 BF16_REL = {"vis": 0.15, "conf": 0.15}  # relative L2 under bf16 autocast; 0.05 for the other outputs
 BF16_REL_DEFAULT = 0.05
