@@ -64,15 +64,17 @@ def test_the_golden_file_lists_every_method(golden):
     assert list(rg.methods()) == METHOD_NAMES
     stored = {k.split("/")[0] for k in golden if not k.startswith("input/")}
     assert stored == set(METHOD_NAMES)
-    for case, images in rg.inputs().items():  # the inputs are regenerated, not only read back
-        assert torch.equal(images, golden[f"input/{case}"]), case
+    for case, images in rg.inputs().items():  # the script still makes these inputs (the tests use the stored ones:
+        # the 5x5 average pooling of "six" is a float32 sum whose order the processor's SIMD kernel decides)
+        torch.testing.assert_close(images, golden[f"input/{case}"], rtol=0, atol=1e-6, msg=case)
 
 
 @pytest.mark.parametrize("name", METHOD_NAMES)
 def test_every_method_reproduces_its_golden_outputs(name, golden, one_torch_thread):
     rg = _recorder()
     model = rg.build(rg.methods()[name])
-    for case, images in rg.inputs().items():
+    for case in rg.inputs():
+        images = golden[f"input/{case}"]
         for key, value in rg.outputs(model, images, keep_all=name == "vanilla").items():
             _close(value, golden[f"{name}/{case}/{key}"], f"{name}/{case}/{key}")
 
@@ -101,9 +103,9 @@ def test_low_memory_forward_matches_the_golden_outputs(name, golden, one_torch_t
     rg = _recorder()
     model = rg.build(rg.methods()[name])
     model.enable_low_memory(frame_chunk=2, token_chunk=64, query_chunk=64)
-    for case, images in rg.inputs().items():
+    for case in rg.inputs():
         with torch.inference_mode():
-            pred = model(images)
+            pred = model(golden[f"input/{case}"])
         ref = golden[f"{name}/{case}/pose_enc"]
         err = (pred["pose_enc"].float() - ref).abs().max().item()
         assert err <= 1e-5 * max(1.0, ref.abs().max().item()), f"{name}/{case}: pose_enc off by {err:.3g}"
