@@ -164,3 +164,94 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "device" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.device)
+
+
+# ---------------------------------------------------------------------------------------- plans from floats (issue 21)
+def plan_inputs(model, images) -> list[tuple]:
+    """Every merge plan ``model(images)`` builds, with the float inputs it was built from.
+
+    Returns ``[(kind, inputs, plan)]``: ``("partition", (scores, num_special, cfg, generator_state, kwargs),
+    partition)``, ``("match", (partition, metric, cfg, generator_state), plan)`` and ``("official",
+    (scores, metric, num_special, cfg), plan)``.
+    """
+    from litevggt.merge import official
+    from litevggt.merge import plan as plan_mod
+
+    seen: list[tuple] = []
+    real_part, real_match, real_official = plan_mod.build_partition, plan_mod.match, official.build_official_plan
+
+    def state(g):
+        return None if g is None else g.get_state()
+
+    def build_partition(scores, num_special, cfg, generator=None, **kwargs):
+        g = state(generator)
+        out = real_part(scores, num_special, cfg, generator, **kwargs)
+        seen.append(("partition", (scores, num_special, cfg, g, kwargs), out))
+        return out
+
+    def match(partition, metric, cfg, generator=None):
+        g = state(generator)
+        out = real_match(partition, metric, cfg, generator)
+        seen.append(("match", (partition, metric, cfg, g), out))
+        return out
+
+    def build_official_plan(scores, metric, num_special, cfg):
+        out = real_official(scores, metric, num_special, cfg)
+        seen.append(("official", (scores, metric, num_special, cfg), out))
+        return out
+
+    plan_mod.build_partition, plan_mod.match, official.build_official_plan = build_partition, match, build_official_plan
+    try:
+        with torch.inference_mode():
+            model(images)
+    finally:
+        plan_mod.build_partition, plan_mod.match, official.build_official_plan = real_part, real_match, real_official
+    return seen
+
+
+def unstable_plans(model, images, delta: float = 1e-5, draws: int = 4) -> list[str]:
+    """The plans of ``model(images)`` that change when their float inputs move by up to ``delta``.
+
+    Tests compare plans exactly between two computations that round differently (the sharded and the
+    one-process forward, the low-memory and the normal one: other shapes, chunks and kernels, whose float32
+    outputs agree to 1e-5). That equality is a property of the code, not of the processor's kernels, only if
+    no plan input sits within rounding noise of a decision (a top-k boundary, a cell minimum, the best
+    and second-best destination). Each plan is rebuilt from its captured inputs with uniform noise of up to
+    ``delta`` (GA scores: absolute, in [0, 1]; the matching metric: relative) and must come out the same:
+    with the default 1e-5 (the outputs' tolerance, ~100 float32 steps) a kernel's rounding cannot move it.
+    Random partitions and random matching (no float decision) are rebuilt from the same generator state.
+    Returns one line per plan that changed (empty: all stable).
+    """
+    from litevggt.merge import official
+    from litevggt.merge import plan as plan_mod
+
+    def gen(state):
+        return None if state is None else torch.Generator().set_state(state)
+
+    def noisy(x, g, relative):
+        u = (delta * (2 * torch.rand(x.shape, generator=g, dtype=torch.float64) - 1)).to(x.device)
+        y = x.double() * (1 + u) if relative else x.double() + u
+        return y.to(x.dtype)
+
+    bad = []
+    for i, (kind, inputs, ref) in enumerate(plan_inputs(model, images)):
+        for d in range(draws):
+            g = torch.Generator().manual_seed(1000 * i + d)
+            if kind == "partition":
+                scores, T, cfg, state, kwargs = inputs
+                if scores is None:
+                    continue
+                got = plan_mod.build_partition(noisy(scores, g, False), T, cfg, gen(state), **kwargs)
+                same = torch.equal(got.role, ref.role) and torch.equal(got.kept_idx, ref.kept_idx)
+            elif kind == "match":
+                part, metric, cfg, state = inputs
+                got = plan_mod.match(part, noisy(metric, g, True), cfg, gen(state))
+                same = torch.equal(got.assign, ref.assign)
+            else:
+                scores, metric, T, cfg = inputs
+                got = official.build_official_plan(noisy(scores, g, False), noisy(metric, g, True), T, cfg)
+                same = torch.equal(got.assign, ref.assign) and torch.equal(got.partition.kept_idx, ref.partition.kept_idx)
+            if not same:
+                bad.append(f"{kind} #{i} changes under noise of {delta:g} (draw {d})")
+                break
+    return bad

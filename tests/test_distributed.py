@@ -21,6 +21,7 @@ import litevggt
 from litevggt import MergeConfig, VGGTConfig
 from litevggt.distributed import frame_range, run_local, shard, shard_counts
 from litevggt.testing import randomize_weights
+from conftest import unstable_plans
 
 pytestmark = pytest.mark.slow  # multi-process (CI runs them; `pytest -m "not slow"` skips them)
 
@@ -104,6 +105,17 @@ def test_two_ranks_equal_one_process(two_ranks, name):
     assert all(v <= TOL for v in full["full_rel"].values()), full["full_rel"]
     assert full["full_shapes"]["depth"][:2] == [B, S]
     assert "full_rel" not in two_ranks[1][name]
+
+
+@pytest.mark.parametrize("name", [n for n in sorted(CASES) if CASES[n][0] is not None])
+def test_plans_are_not_near_a_rounding_decision(name):
+    """test_two_ranks_equal_one_process compares the sharded plans with the one-process plans exactly,
+    although the two forwards round differently (other matmul shapes and reduction orders; outputs within
+    1e-5). That is a claim about the code, not the processor's kernels, because no plan input of these
+    cases is within 1e-5 of a decision (conftest.unstable_plans): one process is enough to check it."""
+    merge, B, S, H, W = CASES[name]
+    images = torch.rand(B, S, 3, H, W, generator=torch.Generator().manual_seed(1))
+    assert unstable_plans(_model(merge), images) == []
 
 
 def test_padded_plan_is_exercised(two_ranks):

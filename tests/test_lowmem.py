@@ -18,6 +18,7 @@ import litevggt
 from litevggt import MergeConfig, VGGTConfig
 from litevggt.lowmem import LowMemoryConfig
 from litevggt.testing import randomize_weights
+from conftest import unstable_plans
 
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
@@ -57,7 +58,9 @@ MERGES = {
     "lite": MergeConfig(recompute_layers=(0, 2)),  # a plan at layers 0 and 2, reused at 1 and 3
     "paper_order": MergeConfig.paper(),
     "size_weighted": MergeConfig(size_weighted=True),
-    "naive": MergeConfig.naive(),
+    # seed 1: with the default seed 0 one of these plans has two destinations within 1e-5 of each other for a
+    # source, so its exact equality below would depend on the rounding (conftest.unstable_plans)
+    "naive": MergeConfig.naive(seed=1),
     "no_cache": MergeConfig(recompute_layers=None),
     "official": MergeConfig.official(recompute_layers=(0, 2)),  # duplicated slots, the DINO-token GA map
 }
@@ -76,6 +79,11 @@ def test_low_memory_equals_normal_forward(name, device):
         assert ls is not None and ls.tokens_per_layer == rs.tokens_per_layer
         assert ls.plan_layers == rs.plan_layers
         assert min(ls.tokens_per_layer.values()) < ls.total_tokens  # it did merge
+        # Exact plans although the two forwards round differently (other chunks and shapes, outputs within
+        # 1e-5): legitimate because no plan input is within 1e-5 of a decision (a property of these inputs,
+        # checked once, on the CPU), so no kernel's rounding can move a plan here.
+        if device.type == "cpu":
+            assert unstable_plans(model, images) == [], name
         for layer, plan in rs.plans.items():
             assert torch.equal(ls.plans[layer].assign, plan.assign)
 
