@@ -27,7 +27,7 @@ import pytest
 
 import litevggt.cli as cli
 
-from conftest import DATA, run_cli as run
+from conftest import DATA, optional_import, run_cli as run
 
 RES = 140
 TINY = ["--config", "tiny", "--resolution", str(RES)]
@@ -190,7 +190,7 @@ def test_a_new_result_folder_gets_the_umask_default(scene_dir, tmp_path, capsys)
 @pytest.mark.parametrize("flags,what", [(["--port", "99999"], "--port"), (["--port", "-1"], "--port"),
                                         (["--host", "999.1.1.1"], "--host"), (["--host", "10.255.255.1"], "--host")])
 def test_view_with_a_bad_port_or_host_exits_within_seconds(flags, what, earlier_result):
-    pytest.importorskip("viser", reason="litevggt view needs viser: pip install 'litevggt[viewer]'")
+    optional_import("viser", "litevggt view needs viser: pip install 'litevggt[viewer]'")
     t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "litevggt", "view", str(earlier_result), *flags],
                        capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": SRC})
