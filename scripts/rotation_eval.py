@@ -222,20 +222,19 @@ def curve_table(result: Dict[str, Any], set_name: str = "wide") -> str:
     """Per run and checkpoint: the metrics of the full model and with the global blocks off."""
     lines = [f"\n**Learning curves on the held-out `{set_name}` scenes** (full model / global blocks off / "
              "no cross-view path; mean over scenes)\n",
-             "| run | step | train loss (last logged) | " + " | ".join(c for _, c in CURVE_KEYS) + " |",
+             "| run | step | train objective (mean of the 5 logged steps up to it) | " + " | ".join(c for _, c in CURVE_KEYS) + " |",
              "|---|---:|---:|" + "---:|" * len(CURVE_KEYS)]
     for name, run in result["runs"].items():
-        train = {int(r["step"]): r for r in run["train"]}
         for row in run["eval"]:
             blk = row.get(set_name)
             if blk is None:
                 continue
-            tr = train.get(row["step"], {})
-            loss = f"{tr['objective']:.2f}" if "objective" in tr else ""
+            recent = [r["objective"] for r in run["train"] if r["step"] <= row["step"] and "objective" in r][-5:]
+            loss = f"{statistics.fmean(recent):.2f}" if recent else ""
             cells = []
             for k, _ in CURVE_KEYS:
                 fmt = "{:.3f}" if k == "absrel" else "{:.1f}"
-                cells.append(" / ".join(fmt.format(blk[v][k]["mean"]) if k in blk[v] else "" for v in VARIANTS))
+                cells.append(" / ".join(fmt.format(blk[v][k]["mean"]) for v in VARIANTS if v in blk and k in blk[v]))
             lines.append(f"| {name} | {row['step']} | {loss} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -251,9 +250,14 @@ def plot_curves(result: Dict[str, Any], path: Path, set_name: str = "wide") -> N
     fig, axes = plt.subplots(1, 4, figsize=(18, 4))
     for i, (name, run) in enumerate(result["runs"].items()):
         color = f"C{i}"
-        tr = run["train"]
+        tr = [r for r in run["train"] if "loss_R" in r]
         if tr:
-            axes[0].plot([r["step"] for r in tr], [r["objective"] for r in tr], color=color, alpha=0.6, label=name)
+            y = np.convolve([r["loss_R"] for r in tr], np.ones(5) / 5, mode="valid")
+            axes[0].plot([r["step"] for r in tr][4:], y, color=color, alpha=0.8, label=name)
+        if run.get("identity_loss_R"):
+            ir = run["identity_loss_R"]
+            y = np.convolve([r["identity_loss_R"] for r in ir], np.ones(50) / 50, mode="valid")
+            axes[0].plot([r["step"] for r in ir][49:], y, ":", color=color, lw=0.8, label=f"{name}: identity poses")
         ev = [r for r in run["eval"] if set_name in r]
         steps = [r["step"] for r in ev]
         for ax, key in zip(axes[1:], ("rot_err_first", "auc@30", "absrel")):
@@ -264,7 +268,7 @@ def plot_curves(result: Dict[str, Any], path: Path, set_name: str = "wide") -> N
     for ax, key in zip(axes[1:], ("rot_err_first", "auc@30", "absrel")):
         if key in base:
             ax.axhline(base[key]["mean"], color="gray", lw=0.8, ls=":", label="identity poses / const depth")
-    for ax, title in zip(axes, ("train objective", f"rotation error vs frame 0 (deg), {set_name}",
+    for ax, title in zip(axes, ("train loss_R (rotation part), moving mean of 5 logs", f"rotation error vs frame 0 (deg), {set_name}",
                                 f"AUC@30, {set_name}", f"depth AbsRel, {set_name}")):
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("step")
@@ -284,6 +288,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                     help="the same wide-baseline scenes seen by 4 frames (the path's sweep in 3 steps of up to 60 deg)")
     ap.add_argument("--paths", type=int, default=3, help="held-out orbit/walk/handheld scenes")
     ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--curve-variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
+                    help="with --run: the variants evaluated at every checkpoint (all at the last one)")
+    ap.add_argument("--curve-sets", nargs="+", default=None, help="with --run: the sets used at every checkpoint "
+                    "but the last (default: all)")
     ap.add_argument("--out", required=True, help="output prefix (.json, .md)")
     args = ap.parse_args(argv)
     torch.manual_seed(0)
@@ -315,7 +323,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         curve = []
         for c in pick:
             step = int(c.name.split("_")[1])
-            r = evaluate(load(str(c)), sets)
+            last = c == pick[-1]
+            use = sets if last or not args.curve_sets else {k: v for k, v in sets.items() if k in args.curve_sets}
+            r = evaluate(load(str(c)), use, VARIANTS if last else tuple(args.curve_variants))
             curve.append({"step": step, **r})
             w = r.get("wide", r.get("paths"))
             print(f"{run.name} step {step}: full rot0 {w['full']['rot_err_first']['mean']:.1f} auc30 "
