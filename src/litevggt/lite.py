@@ -102,5 +102,7 @@ class LiteVGGT(VGGT):
         """
         from .builder import load
 
-        return load(source,  # type: ignore[return-value]  # load returns the class its merge argument selects merge=MergeConfig() if merge is None else merge, config=config, strict=strict,
-                    device=device, fp8=fp8)
+        model = load(source, merge=MergeConfig() if merge is None else merge, config=config, strict=strict,
+                     device=device, fp8=fp8)
+        assert isinstance(model, LiteVGGT)  # load builds the class its merge argument selects
+        return model
