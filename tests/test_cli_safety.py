@@ -252,12 +252,25 @@ def test_ctrl_c_while_torch_is_imported_is_one_line():
                                                                      "written to 'y'"], p.stderr
 
 
-def test_sigint_in_the_first_second_is_one_line(scene_dir, tmp_path):
-    """A real SIGINT 0.3 s after start: torch is being imported then (it takes about a second here)."""
+def _mapped(pid: int, needle: str) -> bool:
+    try:
+        return needle in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc to see when torch starts loading")
+def test_sigint_while_torch_loads_is_one_line(scene_dir, tmp_path):
+    """A real SIGINT as soon as the command starts loading torch's libraries (seen in /proc/PID/maps), so
+    the signal lands during ``import torch`` or just after, never in the interpreter's own start-up,
+    which no program can handle (a fixed delay did, on a loaded machine)."""
     p = subprocess.Popen([sys.executable, "-m", "litevggt", "reconstruct", str(scene_dir), "--out",
                           str(tmp_path / "o"), *TINY], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONPATH": SRC})
-    time.sleep(0.3)
+    deadline = time.monotonic() + 60
+    while not _mapped(p.pid, "libtorch") and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert p.poll() is None, "the command ended before torch was loaded"
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130, err
