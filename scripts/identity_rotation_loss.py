@@ -10,22 +10,30 @@ iterations that all predict the same).
 
     python scripts/identity_rotation_loss.py pilot-wide-geo-attn 800
 """
-import json, sys, csv, torch, numpy as np
-torch.set_num_threads(1)
+import json
+import sys
+
+import numpy as np
+import torch
+
 from litevggt.train.config import TrainConfig
-from litevggt.train.data import TrainDataset, DynamicBatchSampler, BatchLoader, build_sources
+from litevggt.train.data import BatchLoader, DynamicBatchSampler, TrainDataset, build_sources
 from litevggt.train.normalization import normalize_camera_extrinsics_and_points_batch
 from litevggt.utils.geometry import extri_intri_to_pose_encoding
+
+torch.set_num_threads(1)
 name, n_steps = sys.argv[1], int(sys.argv[2])
 cfg = TrainConfig.from_json(f'configs/{name}.json')
 src = build_sources(cfg.data, cfg.seed)
 ds = TrainDataset(cfg.data, cfg.seed, 'train', 14, src)
 sp = DynamicBatchSampler(cfg.data, cfg.seed)
 ld = BatchLoader(ds, 0)
-pos = 0; rows = []
+pos = 0
+rows = []
 allq = []
 for step in range(n_steps):
-    plan = sp.plan(step, 0, pos); pos = plan.end
+    plan = sp.plan(step, 0, pos)
+    pos = plan.end
     b = ld.load(plan)
     E, *_ = normalize_camera_extrinsics_and_points_batch(b['extrinsics'], cam_points=b['cam_points'], world_points=b['world_points'], depths=b['depths'], point_masks=b['point_masks'])
     enc = extri_intri_to_pose_encoding(E, b['intrinsics'], b['images'].shape[-2:])
