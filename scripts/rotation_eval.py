@@ -256,7 +256,8 @@ def plot_curves(result: Dict[str, Any], path: Path, set_name: str = "wide") -> N
             axes[0].plot([r["step"] for r in tr][4:], y, color=color, alpha=0.8, label=name)
         if run.get("identity_loss_R"):
             ir = run["identity_loss_R"]
-            y = np.convolve([r["identity_loss_R"] for r in ir], np.ones(50) / 50, mode="valid")
+            w = sum(0.6 ** k for k in range(4)) / 4  # on the logged scale (4 camera-head iterations, gamma 0.6)
+            y = w * np.convolve([r["identity_loss_R"] for r in ir], np.ones(50) / 50, mode="valid")
             axes[0].plot([r["step"] for r in ir][49:], y, ":", color=color, lw=0.8, label=f"{name}: identity poses")
         ev = [r for r in run["eval"] if set_name in r]
         steps = [r["step"] for r in ev]
