@@ -176,6 +176,18 @@ def test_overwrite_keeps_the_folder_mode(earlier_result, scene_dir, tmp_path, ca
     assert stat.S_IMODE(rec.stat().st_mode) == 0o751
 
 
+def test_a_read_only_result_folder_is_replaced_and_stays_read_only(earlier_result, scene_dir, tmp_path, capsys):
+    rec = _copy_result(earlier_result, tmp_path / "rec")
+    os.chmod(rec, 0o555)
+    try:
+        code, _, err = run(["reconstruct", str(scene_dir), "--out", str(rec), *TINY, "--overwrite", "--quiet"],
+                           capsys)
+        assert code == 0, err
+        assert stat.S_IMODE(rec.stat().st_mode) == 0o555 and (rec / "summary.json").exists()
+    finally:
+        os.chmod(rec, 0o755)
+
+
 def test_a_new_result_folder_gets_the_umask_default(scene_dir, tmp_path, capsys):
     old = os.umask(0o022)
     try:

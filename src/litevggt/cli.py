@@ -203,6 +203,7 @@ class ResultDir:
         self.staging: Path | None = None
         self.staging_name: str | None = None  # kept after abort, to translate error messages
         self.committed = False
+        self.mode: int | None = None  # of the folder a commit replaces (set by prepare)
         if out.is_symlink():
             target = out.resolve()
             if not target.exists():
@@ -251,8 +252,9 @@ class ResultDir:
             parent.mkdir(parents=True, exist_ok=True)
             self.staging = _make_sibling(self.path, "new")
             self.staging_name = str(self.staging)
-            if self.path.is_dir():  # keep the replaced folder's permissions (a new one keeps the umask default)
-                os.chmod(self.staging, stat.S_IMODE(self.path.stat().st_mode))
+            # the replaced folder's permissions, applied at the commit (a read-only one must still be written
+            # into first); a new folder keeps the umask's default
+            self.mode = stat.S_IMODE(self.path.stat().st_mode) if self.path.is_dir() else None
             probe = self.staging / ".probe"
             probe.write_bytes(b"0" * 4096)
             probe.unlink()
@@ -277,6 +279,8 @@ class ResultDir:
     def commit(self) -> None:
         assert self.staging is not None
         backup = self.staging.with_name(self.staging.name.replace("-new-", "-old-"))
+        if self.mode is not None:
+            os.chmod(self.staging, self.mode)
         with _signals_blocked():
             if self.path.exists():
                 os.rename(self.path, backup)
