@@ -109,7 +109,9 @@ def test_failures_come_first_with_ids_and_messages(tmp_path):
     # the module that cannot be imported is one error; the other module's tests still ran
     assert (tests["total"], tests["passed"], tests["failed"], tests["errors"], tests["skipped"]) == (7, 2, 2, 2, 1)
     assert list(summary)[0] == "verdict" and summary["verdict"].startswith("DEVICE TESTS FAILED: 2 failed, 2 errors")
-    by_id = {f["id"].split("::")[-1]: f for f in tests["failures"]}
+    # a collection error's JUnit name is the module's dotted path, relative to the rootdir in a way that depends
+    # on where the clone and the temporary folder are (e.g. "pytest-of-root.pytest-65.<test>.fake.test_fake_import")
+    by_id = {(f["id"].split("::")[-1] if "::" in f["id"] else f["id"].split(".")[-1]): f for f in tests["failures"]}
     assert set(by_id) == {"test_fails", "test_errors", "test_param[2]", "test_fake_import"}, by_id
     assert by_id["test_fake_import"]["kind"] == "error" and "litevggt_no_such_module" in by_id["test_fake_import"]["message"]
     assert by_id["test_fails"]["kind"] == "failure" and "arithmetic is off" in by_id["test_fails"]["message"]
