@@ -27,7 +27,7 @@ def optional_import(name: str, why: str):
     try:
         return importlib.import_module(name)
     except (ImportError, OSError) as e:
-        pytest.skip(f"{name} cannot be imported ({why}): {type(e).__name__}: {e}", allow_module_level=True)
+        pytest.skip(reason=f"{name} cannot be imported ({why}): {type(e).__name__}: {e}", allow_module_level=True)
 
 
 @pytest.fixture
@@ -144,7 +144,7 @@ def device(request) -> torch.device:
 def needs_float64(device) -> None:
     """Skip on MPS, which has no float64, a test whose claim is made in float64."""
     if torch.device(device).type == "mps":
-        pytest.skip("MPS has no float64; this claim is checked in float64")
+        pytest.skip(reason="MPS has no float64; this claim is checked in float64")
 
 
 def to_device(obj, device):

@@ -230,7 +230,7 @@ def test_merged_global_block_compiles_fullgraph_with_a_traceable_rope(device):
     On every device; the size-weighted variant uses the device's default bias form (``auto``: the extra
     head channel on CUDA, the SDPA mask elsewhere)."""
     if device.type == "mps":
-        pytest.skip("inductor's MPS backend is a prototype; the library does not compile there")
+        pytest.skip(reason="inductor's MPS backend is a prototype; the library does not compile there")
     blk, x, pos, plan = _block_and_plan(device)
 
     def fn(x: Tensor) -> Tensor:

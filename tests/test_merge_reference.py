@@ -252,7 +252,7 @@ def test_merged_attention_bias_forms_under_bf16_autocast(device):
     output are each rounded once; measured with CPU autocast: <= 4.9e-3 against the reference, 2.9e-3 between
     the forms: 4x margin), and against each other <= 2e-2. A wrong or missing bias moves it by > 1e-1."""
     if device.type == "mps":
-        pytest.skip("bf16 autocast on MPS is not a path the library uses (the CLI runs float32 there)")
+        pytest.skip(reason="bf16 autocast on MPS is not a path the library uses (the CLI runs float32 there)")
     merge = MergeConfig.paper(protect_ratio=0.3, recompute_layers=(0, 2), size_weighted=True)
     model = LiteVGGT.from_vggt(_model(device=device), merge=merge)
     images = torch.rand(2, 5, 3, 70, 56, generator=torch.Generator().manual_seed(1)).to(device)

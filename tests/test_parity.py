@@ -94,7 +94,7 @@ def test_aggregator_tokens_reproduce_upstream(tiny_model, case, device):
 def test_full_model_under_bf16_autocast_stays_close(tiny_model, case, device):
     """bf16 autocast on the device (what the CLI runs on CUDA): every output finite and within BF16_REL."""
     if device.type == "mps":
-        pytest.skip("bf16 autocast on MPS is not a path the library uses (the CLI runs float32 there)")
+        pytest.skip(reason="bf16 autocast on MPS is not a path the library uses (the CLI runs float32 there)")
     model = _model_on(tiny_model, device)
     inputs, _, expected = load_case(case)
     inputs = to_device(inputs, device)
