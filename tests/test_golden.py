@@ -36,14 +36,6 @@ def _recorder():
 
 
 @pytest.fixture(scope="module")
-def one_torch_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
-@pytest.fixture(scope="module")
 def golden():
     return load_file(str(GOLDEN))
 
@@ -70,7 +62,7 @@ def test_the_golden_file_lists_every_method(golden):
 
 
 @pytest.mark.parametrize("name", METHOD_NAMES)
-def test_every_method_reproduces_its_golden_outputs(name, golden, one_torch_thread):
+def test_every_method_reproduces_its_golden_outputs(name, golden, one_thread):
     rg = _recorder()
     model = rg.build(rg.methods()[name])
     for case in rg.inputs():
@@ -97,7 +89,7 @@ LOW_MEMORY = ["vggt_star", "ga_cache", "naive", "official", "size_weighted", "pa
 
 
 @pytest.mark.parametrize("name", LOW_MEMORY)
-def test_low_memory_forward_matches_the_golden_outputs(name, golden, one_torch_thread):
+def test_low_memory_forward_matches_the_golden_outputs(name, golden, one_thread):
     """Low-memory inference (frame chunks of 2, token chunks of 64) against the same golden outputs,
     within 1e-5 relative as the low-memory forward promises."""
     rg = _recorder()

@@ -74,8 +74,8 @@ def build_plan(x: torch.Tensor, images: torch.Tensor, num_special: int, patch_si
         raise ValueError(f"metric must be [B, N, C'] like x {tuple(x.shape[:2])}; got {tuple(metric.shape)}")
     with torch.no_grad():
         B, N, C = x.shape
-        plans.offer_patch_tokens(x.view(B, plans.S, -1, C)[:, :, num_special:])  # kept if the planner reads them
+        patch = x.view(B, plans.S, -1, C)[:, :, num_special:]  # [B, S, Hp*Wp, C]
+        plans.offer_patch_tokens(patch)  # kept if the planner reads them
         if plans.planner is None and cfg.uses_scores:
-            plans.scores = ga_map(images, x.view(B, plans.S, -1, C)[:, :, num_special:], cfg, proj,
-                                  patch_size=patch_size)
+            plans.scores = ga_map(images, patch, cfg, proj, patch_size=patch_size)
         return plans.build(x if metric is None else metric)
