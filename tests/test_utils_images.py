@@ -13,7 +13,7 @@ from litevggt.utils import (
     load_image,
     preprocess_images,
 )
-from litevggt.utils.images import _exif_orientation
+from litevggt.utils.images import image_hw
 from conftest import optional_import
 
 LOGGER = "litevggt.utils.images"
@@ -96,12 +96,10 @@ def test_same_sizes_no_warning(caplog):
 def test_values_in_unit_range_and_uint8_grid():
     rng = np.random.default_rng(0)
     noisy = (rng.random((37, 50, 3)) > 0.5).astype(np.uint8) * 255  # overshoots in bicubic
-    for resample in ("antialias", "cv2"):
-        x = preprocess_images([noisy], target_size=112, resample=resample)
-        assert x.min() >= 0 and x.max() <= 1
-        assert torch.equal((x * 255).round() / 255, x)
-    xf = preprocess_images([noisy.astype(np.float32) / 255], target_size=112)
-    assert xf.min() >= 0 and xf.max() <= 1
+    x = preprocess_images([noisy], target_size=112)
+    assert x.min() >= 0 and x.max() <= 1
+    assert torch.equal((x * 255).round() / 255, x)
+    assert torch.equal(preprocess_images([noisy.astype(np.float32) / 255], target_size=112), x)
 
 
 def test_torch_and_numpy_inputs_agree():
@@ -109,25 +107,29 @@ def test_torch_and_numpy_inputs_agree():
     a = preprocess_images([img], target_size=56)
     b = preprocess_images([torch.from_numpy(img).permute(2, 0, 1)], target_size=56)
     c = preprocess_images([torch.from_numpy(img).permute(2, 0, 1).float() / 255], target_size=56)
-    assert torch.equal(a, b)
-    assert (a - c).abs().max() <= 0.5 / 255 + 1e-6
+    assert torch.equal(a, b) and torch.equal(a, c)
 
 
-def test_resamplers_agree_on_smooth_upscale():
-    img = _smooth(60, 80)
-    a = preprocess_images([img], target_size=112, resample="antialias")
-    b = preprocess_images([img], target_size=112, resample="cv2")
-    assert (a - b).abs().max() <= 3 / 255
+def test_resize_is_pillow_bicubic():
+    """A 3.75x downscale to an odd-width grid: Pillow's BICUBIC on the uint8 RGB image, / 255 (upstream's)."""
+    from PIL import Image
 
-
-def test_antialias_resize_is_close_to_pil_bicubic():
-    PIL = optional_import("PIL.Image", "Pillow is only used as a reference here")
     rng = np.random.default_rng(1)
-    img = cv2.GaussianBlur((rng.random((300, 420, 3)) * 255).astype(np.uint8), (0, 0), 1.0)
-    x = preprocess_images([img], target_size=112)  # 84x112: a 3.75x downscale
-    ref = np.asarray(PIL.fromarray(img).resize((112, 84), PIL.BICUBIC)).astype(np.float32) / 255
-    diff = np.abs(x[0].permute(1, 2, 0).numpy() - ref)
-    assert diff.max() <= 2 / 255 and diff.mean() < 0.5 / 255
+    img = cv2.GaussianBlur((rng.random((300, 421, 3)) * 255).astype(np.uint8), (0, 0), 1.0)
+    x = preprocess_images([img], target_size=126)  # 84x126
+    ref = np.asarray(Image.fromarray(img).resize((126, 84), Image.Resampling.BICUBIC)).astype(np.float32) / 255
+    assert x.shape == (1, 3, 84, 126) and np.array_equal(x[0].permute(1, 2, 0).numpy(), ref)
+
+
+def test_sizes_use_upstreams_float_arithmetic():
+    """``round(h * (t / w) / p)``, not ``round(h * t / w / p)``: the two differ on some sizes (found by search)."""
+    from litevggt.utils.images import resized_hw
+
+    found = [(h, w) for w in range(200, 4000, 7) for h in range(1, w) if
+             round(h * (518 / w) / 14) != round(h * 518 / w / 14)][:3]
+    assert found, "no size where the two orders of operations round differently"
+    for h, w in found:
+        assert resized_hw((h, w), "crop", 518, 14)[0] == max(14, round(h * (518 / w) / 14) * 14)
 
 
 def test_info_maps_points_back_to_original():
@@ -152,8 +154,8 @@ def test_preprocess_errors():
         load_and_preprocess_images(["does-not-matter.png"], target_size=50)
     with pytest.raises(ValueError, match="mode must be one of"):
         preprocess_images([img], mode="resize")
-    with pytest.raises(ValueError, match="resample"):
-        preprocess_images([img], resample="nearest")
+    with pytest.raises(TypeError, match="resample"):  # one resampler: upstream's (Pillow BICUBIC)
+        preprocess_images([img], resample="cv2")
     with pytest.raises(ValueError, match="patch_size must be a positive int"):
         preprocess_images([img], patch_size=0)
     with pytest.raises(ValueError, match="at least one image"):
@@ -195,7 +197,10 @@ def test_load_image_grayscale_and_16bit(tmp_path):
     rgb16 = np.stack((deep, 65535 - deep, np.full_like(deep, 257 * 7)), -1)
     out = load_image(_write(tmp_path / "d.png", rgb16))
     assert out.dtype == np.uint8
-    assert np.array_equal(out, np.round(rgb16 / 257.0).astype(np.uint8))
+    assert np.array_equal(out, (rgb16 >> 8).astype(np.uint8))  # Pillow's own 16 -> 8 bit reduction, as upstream
+    gray16 = deep[:, :, None]
+    out = load_image(_write(tmp_path / "g16.png", gray16[:, :, 0]))  # upstream would saturate (all but 0 white)
+    assert np.array_equal(out, np.repeat(np.round(gray16 / 257.0).astype(np.uint8), 3, axis=2))
 
 
 def test_load_image_alpha_composited_on_white(tmp_path):
@@ -239,11 +244,11 @@ def test_load_image_exif_orientation_jpeg(tmp_path):
     exif[0x0112] = 6  # rotate 90 degrees clockwise for display
     path = tmp_path / "rot.jpg"
     Image.fromarray(_smooth(16, 24)).save(path, exif=exif.tobytes(), quality=95)
-    assert _exif_orientation(path.read_bytes()) == 6
     out = load_image(path)
     assert out.shape == (24, 16, 3)
-    ref = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB")).astype(int)
-    assert np.abs(out.astype(int) - ref).max() <= 2
+    assert image_hw(path) == (24, 16)
+    ref = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"))
+    assert np.array_equal(out, ref)
     # and the same as OpenCV's own EXIF handling in IMREAD_COLOR
     cv = cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1].astype(int)
     assert np.abs(out.astype(int) - cv).max() <= 2

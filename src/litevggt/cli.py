@@ -102,7 +102,7 @@ class FramePlan:
 
 def plan_frames(source: str, stride: int, max_frames: int | None) -> FramePlan:
     """Image paths for INPUT (folder, glob, list file or video), after --stride and --max-frames."""
-    from .utils.images import list_images, load_image
+    from .utils.images import image_hw, list_images
 
     path = Path(source)
     if path.is_file() and path.suffix.lower() in VIDEO_EXTS:
@@ -126,8 +126,11 @@ def plan_frames(source: str, stride: int, max_frames: int | None) -> FramePlan:
         logger.warning("--max-frames %d: skipping the last %d frames (%s ... %s)", max_frames,
                        len(picked) - max_frames, picked[max_frames].name, picked[-1].name)
         picked = picked[:max_frames]
-    first = load_image(picked[0])  # one decode, for the memory estimate before the run
-    return FramePlan(picked, count=len(picked), first_hw=tuple(first.shape[:2]))
+    try:
+        first_hw = image_hw(picked[0])  # the header only (orientation applied), for the memory estimate
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    return FramePlan(picked, count=len(picked), first_hw=first_hw)
 
 
 def extract_video_frames(video: Path, stride: int, max_frames: int | None, work: Path) -> list[Path]:
@@ -160,10 +163,12 @@ def extract_video_frames(video: Path, stride: int, max_frames: int | None, work:
     return out
 
 
-def processed_hw(original_hw: tuple[int, int], resolution: int, patch: int = 14) -> tuple[int, int]:
-    """(H, W) of an image of `original_hw` after crop-mode preprocessing (width = resolution)."""
+def processed_hw(original_hw: tuple[int, int], resolution: int, patch: int = 14, mode: str = "crop") -> tuple[int, int]:
+    """(H, W) of an image of `original_hw` after preprocessing in `mode` (crop: width = resolution; pad: square)."""
     from .utils.images import resized_hw
 
+    if mode == "pad":
+        return resolution, resolution
     h, w = resized_hw(original_hw, "crop", resolution, patch)
     return min(h, resolution), w
 
@@ -390,7 +395,8 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
         results.check_inputs(plan.paths, "the input image")
         S = plan.count
         if plan.first_hw is not None and S:
-            H, W = (args.resolution, args.resolution) if args.pad_mixed else processed_hw(plan.first_hw, args.resolution)
+            H, W = (args.resolution, args.resolution) if args.pad_mixed else \
+                processed_hw(plan.first_hw, args.resolution, mode=args.preprocess)
             _plan_memory(cfg, merge, S if par is None else par.share(S), H, W, device, precision, args.low_memory,
                          weights_loaded=False)
             need = output_bytes(S, H, W, args.conf_threshold, args.sparse_points_per_frame)
@@ -421,11 +427,12 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             paths = plan.paths if plan.video is None else \
                 extract_video_frames(plan.video, args.stride, args.max_frames, Path(tmp) / "video")
             images, infos = load_and_preprocess_images(paths if par is None else paths[par.frames(len(paths))],
-                                                       mode="crop", target_size=args.resolution, return_info=True)
+                                                       mode=args.preprocess, target_size=args.resolution,
+                                                       return_info=True)
             if par is not None:  # every rank read its frames: every rank's infos, for the checks and the export
                 infos = [i for part in par.checkpoint(infos) for i in part]
-            distinct = sorted({tuple(i.content_hw) for i in infos})
-            if len(distinct) > 1 and not args.pad_mixed:
+            distinct = sorted({tuple(i.content_hw) for i in infos})  # pad mode pads every image to a square
+            if len(distinct) > 1 and args.preprocess == "crop" and not args.pad_mixed:
                 raise UserError(f"the {len(paths)} images have {len(distinct)} different sizes after resizing "
                                 f"({', '.join(f'{h}x{w}' for h, w in distinct[:4])}); pass --pad-mixed to pad them to "
                                 "one size (white borders, as upstream) or use images from one camera")
@@ -683,10 +690,15 @@ def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], ar
     colors_src = (np.clip(r["images"], 0, 1) * 255).round().astype(np.uint8)
     E, K_model = r["extrinsics"], r["intrinsics"]
     S, H, W = r["depth"].shape
-    pts, cols = points_from_depth(r["depth"], E, K_model, colors_src, conf=r["depth_conf"],
+    depth = r["depth"].copy()  # for the points: the white borders of pad mode and --pad-mixed are not the scene
+    for i, info in enumerate(infos):
+        content = np.zeros((H, W), dtype=bool)
+        content[info.pad_top:info.pad_top + info.content_hw[0], info.pad_left:info.pad_left + info.content_hw[1]] = True
+        depth[i][~content] = np.nan
+    pts, cols = points_from_depth(depth, E, K_model, colors_src, conf=r["depth_conf"],
                                   conf_threshold=args.conf_threshold)
     write_ply(out / "points.ply", pts, cols)
-    sp, sc = points_from_depth(r["depth"], E, K_model, colors_src, conf=r["depth_conf"],
+    sp, sc = points_from_depth(depth, E, K_model, colors_src, conf=r["depth_conf"],
                                conf_threshold=args.conf_threshold, max_points_per_frame=args.sparse_points_per_frame)
     tracks = errors = None
     shared = ba is not None and ba.applied and ba.stats["options"]["shared_camera"]
@@ -741,7 +753,7 @@ def demo(args: argparse.Namespace, ctx: RunContext | None = None) -> dict:
         ns = argparse.Namespace(**vars(args))
         ns.input = str(scene_dir / "frame_*.png")  # only the frames, not the ground-truth files beside them
         for k, v in dict(stride=1, max_frames=None, merge="ga", attention="dense", fp8="off", no_points_head=False,
-                         pad_mixed=False, low_memory="auto").items():
+                         pad_mixed=False, preprocess="crop", low_memory="auto").items():
             if not hasattr(ns, k):
                 setattr(ns, k, v)
         ns.resolution = res
@@ -927,6 +939,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="chunked inference with compact taps (see litevggt.lowmem): auto (default) uses it only "
                         "when the normal forward is predicted not to fit the free memory")
     r.add_argument("--pad-mixed", action="store_true", help="pad images of different aspect ratios to one size")
+    r.add_argument("--preprocess", default="crop", choices=["crop", "pad"],
+                   help="upstream's preprocessing modes: crop (default; width -> --resolution, taller images "
+                        "centre-cropped) or pad (longer side -> --resolution, white borders to a square; the borders "
+                        "give no points)")
     d = sub.add_parser("demo", help="reconstruct the bundled default scene", parents=[glob])
     common(d)
     d.add_argument("--frames", type=_int_at_least(1), default=8)

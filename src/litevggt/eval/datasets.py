@@ -44,7 +44,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Type, Union
 import cv2
 import numpy as np
 
-from ..utils.images import is_image_file, natural_key
+from ..utils.images import image_hw, is_image_file, natural_key
 
 logger = logging.getLogger(__name__)
 
@@ -296,10 +296,8 @@ def _scaled_intrinsics(base: Tuple[float, float, float, float], hw: Tuple[int, i
 
 
 def _image_hw(path: Path) -> Tuple[int, int]:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"cannot read image {path}")
-    return int(img.shape[0]), int(img.shape[1])
+    """(H, W) of an image as the model's loader decodes it (EXIF orientation applied), from its header."""
+    return image_hw(path)
 
 
 def uniform_indices(n: int, k: Optional[int]) -> List[int]:

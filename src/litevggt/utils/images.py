@@ -1,25 +1,31 @@
-"""Image loading, listing and VGGT preprocessing (SPEC 9.1), on OpenCV and torch; no PIL dependency.
+"""Image loading, listing and VGGT preprocessing (SPEC 9.1): upstream VGGT's pixels, bit for bit.
 
-- :func:`load_image` decodes one file into ``uint8 [H, W, 3]`` RGB, with EXIF orientation applied,
-  alpha composited onto white, grayscale expanded and 16-bit scaled to 8-bit.
+- :func:`load_image` decodes one file into ``uint8 [H, W, 3]`` RGB with Pillow, as upstream's
+  ``vggt.utils.load_fn.load_and_preprocess_images`` does (RGBA composited onto white, then
+  ``convert("RGB")``), with EXIF orientation applied.
 - :func:`preprocess_images` turns images of any size into ``[N, 3, H, W]`` float32 in [0, 1] with
-  H and W multiples of the patch size ("crop" or "pad" mode), with ``return_info=True`` also the
-  per-image :class:`PreprocessInfo` that maps processed pixels back to the original image;
-  :func:`load_and_preprocess_images` does the same from image files.
+  H and W multiples of the patch size ("crop" or "pad" mode), resized with Pillow's BICUBIC filter as
+  upstream does; with ``return_info=True`` also the per-image :class:`PreprocessInfo` that maps processed
+  pixels back to the original image. :func:`load_and_preprocess_images` does the same from image files
+  (decoding and resizing in a few threads: Pillow releases the GIL, and the pixels do not depend on the
+  thread count).
 - :func:`list_images` expands a folder, a glob pattern or a text file of paths; :func:`natural_key`
   is its sort order and :data:`IMAGE_EXTENSIONS` the files it takes (the evaluation readers use both).
 
-Differences from upstream ``vggt.utils.load_fn`` (which uses PIL):
+Equal to upstream (``facebookresearch/vggt`` ``load_and_preprocess_images``, checked with ``torch.equal``
+against its outputs on JPEG, PNG, RGBA, greyscale, enlarged and mixed-size files in both modes,
+``tests/test_preprocess_upstream.py``) for every file upstream reads correctly. The differences, each
+where upstream's result is wrong for the user:
 
-- Upstream ignores EXIF orientation (``Image.open`` does not apply it); here it is applied, so
-  phone photos come out upright.
-- Upstream resizes with PIL BICUBIC. The default ``resample="antialias"`` uses
-  ``torch.nn.functional.interpolate(mode="bicubic", antialias=True)``, which is the same filter
-  (Keys a = -0.5, support widened by the downscale factor); after rounding to 8 bit it is within
-  about 1/255 of PIL, but not bit-identical. ``resample="cv2"`` uses ``cv2.INTER_CUBIC``
-  (a = -0.75, **no** antialiasing): close to PIL when upscaling, but strongly aliased when
-  downscaling by large factors (measured mean |diff| ~10/255, max ~100/255 vs PIL on a textured
-  2016x1512 -> 518x392 resize).
+- **EXIF orientation is applied** (``PIL.ImageOps.exif_transpose``); upstream ignores it, so phone photos
+  come out sideways there. A file without an orientation tag (or with tag 1) gives upstream's tensor.
+- Alpha other than RGBA (grey + alpha, palette or RGB/grey with a transparent colour) is composited onto
+  white too; upstream composites only RGBA and drops the other alpha channels, showing whatever colour the
+  transparent pixels store.
+- 16-bit greyscale and 32-bit integer images are scaled to 8 bit (``round(v / 257)``) and float images
+  (mode ``F``) taken as [0, 1]; upstream's ``convert("RGB")`` saturates them (every value above 255 is
+  white). 16-bit RGB PNGs are reduced to 8 bit by Pillow itself, as upstream.
+- A side that would round to zero patches is one patch (upstream's resize fails there).
 """
 
 from __future__ import annotations
@@ -28,15 +34,15 @@ import glob
 import logging
 import os
 import re
-import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Sequence, Tuple, Union
+from typing import List, Optional, Sequence, Tuple, Union
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from PIL import Image, ImageOps, UnidentifiedImageError
 
 logger = logging.getLogger(__name__)
 
@@ -45,11 +51,15 @@ ImageLike = Union[np.ndarray, torch.Tensor]
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
 _MODES = ("crop", "pad")
-_RESAMPLE = ("antialias", "cv2")
+#: Pillow modes with an alpha channel besides RGBA (composited onto white after ``convert("RGBA")``).
+_OTHER_ALPHA = frozenset({"LA", "La", "PA", "RGBa"})
+#: Pillow modes of more than 8 bits per pixel that ``convert("RGB")`` would saturate.
+_DEEP_INT = frozenset({"I", "I;16", "I;16B", "I;16L", "I;16N"})
 
 __all__ = [
     "IMAGE_EXTENSIONS",
     "PreprocessInfo",
+    "image_hw",
     "is_image_file",
     "load_image",
     "list_images",
@@ -60,139 +70,9 @@ __all__ = [
 
 
 # ------------------------------------------------------------------------------------------------
-# EXIF orientation
-# ------------------------------------------------------------------------------------------------
-def _tiff_orientation(tiff: bytes) -> int:
-    """Orientation tag (0x0112) of IFD0 of a TIFF/EXIF block; 1 when absent or malformed."""
-    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
-        return 1
-    endian = "<" if tiff[:2] == b"II" else ">"
-    try:
-        magic, ifd = struct.unpack_from(endian + "HI", tiff, 2)
-        if magic != 42:
-            return 1
-        (count,) = struct.unpack_from(endian + "H", tiff, ifd)
-        for n in range(count):
-            tag, typ = struct.unpack_from(endian + "HH", tiff, ifd + 2 + 12 * n)
-            if tag == 0x0112:
-                if typ != 3:  # SHORT
-                    return 1
-                (value,) = struct.unpack_from(endian + "H", tiff, ifd + 2 + 12 * n + 8)
-                return value if 1 <= value <= 8 else 1
-    except struct.error:
-        return 1
-    return 1
-
-
-def _exif_chunk(data: bytes, png: bool) -> bytes | None:
-    """The payload of a PNG ``eXIf`` or a WebP ``EXIF`` chunk (None if absent): PNG chunks are
-    ``length (big-endian) | kind | payload | CRC``, WebP (RIFF) chunks ``kind | length (little-endian) | payload``
-    padded to an even size."""
-    pos, name = (8, b"eXIf") if png else (12, b"EXIF")
-    while pos + 8 <= len(data):
-        if png:
-            length, kind = struct.unpack_from(">I4s", data, pos)
-            step = 12 + length
-        else:
-            kind, length = struct.unpack_from("<4sI", data, pos)
-            step = 8 + length + (length & 1)
-        if kind == name:
-            return data[pos + 8 : pos + 8 + length]
-        if png and kind == b"IEND":
-            break
-        pos += step
-    return None
-
-
-def _exif_orientation(data: bytes) -> int:
-    """EXIF orientation (1..8) of an encoded JPEG, PNG or WebP file; 1 when there is none (or TIFF)."""
-    try:
-        if data[:2] == b"\xff\xd8":  # JPEG: look for an APP1 "Exif" segment before the scan
-            pos = 2
-            while pos + 4 <= len(data) and data[pos] == 0xFF:
-                marker = data[pos + 1]
-                if marker == 0xFF:  # fill byte
-                    pos += 1
-                    continue
-                if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                    pos += 2
-                    continue
-                if marker in (0xDA, 0xD9):  # start of scan / end of image
-                    break
-                (length,) = struct.unpack_from(">H", data, pos + 2)
-                segment = data[pos + 4 : pos + 2 + length]
-                if marker == 0xE1 and segment[:6] == b"Exif\x00\x00":
-                    return _tiff_orientation(segment[6:])
-                pos += 2 + length
-        elif data[:8] == b"\x89PNG\r\n\x1a\n" or (data[:4] == b"RIFF" and data[8:12] == b"WEBP"):
-            chunk = _exif_chunk(data, png=data[:4] != b"RIFF")
-            if chunk is not None:
-                return _tiff_orientation(chunk[6:] if chunk[:6] == b"Exif\x00\x00" else chunk)
-        # TIFF: not handled here; OpenCV's TIFF decoder (libtiff) already applies the orientation
-        # tag while decoding, even with IMREAD_UNCHANGED (checked with OpenCV 5.1, all 8 values).
-    except struct.error:
-        return 1
-    return 1
-
-
-def _apply_orientation(img: np.ndarray, orientation: int) -> np.ndarray:
-    """Transform a stored image ``[H, W, ...]`` to its display orientation (EXIF values 1..8)."""
-    if orientation == 2:  # mirror left-right
-        img = img[:, ::-1]
-    elif orientation == 3:  # rotate 180
-        img = img[::-1, ::-1]
-    elif orientation == 4:  # mirror top-bottom
-        img = img[::-1]
-    elif orientation == 5:  # transpose (mirror about the main diagonal)
-        img = np.swapaxes(img, 0, 1)
-    elif orientation == 6:  # rotate 90 clockwise
-        img = np.swapaxes(img, 0, 1)[:, ::-1]
-    elif orientation == 7:  # transverse (mirror about the anti-diagonal)
-        img = np.swapaxes(img, 0, 1)[::-1, ::-1]
-    elif orientation == 8:  # rotate 90 counter-clockwise
-        img = np.swapaxes(img, 0, 1)[::-1]
-    return np.ascontiguousarray(img)
-
-
-# ------------------------------------------------------------------------------------------------
 # loading
 # ------------------------------------------------------------------------------------------------
-def _to_unit_float(arr: np.ndarray, path: str) -> np.ndarray:
-    """Decoded pixels of any supported depth -> float32 in [0, 1]."""
-    if arr.dtype == np.uint8:
-        return arr.astype(np.float32) / 255.0
-    if arr.dtype == np.uint16:
-        return arr.astype(np.float32) / 65535.0
-    if np.issubdtype(arr.dtype, np.floating):
-        return np.clip(np.nan_to_num(arr.astype(np.float32)), 0.0, 1.0)
-    raise ValueError(f"image {path!r} has an unsupported pixel type {arr.dtype}; expected 8-bit, 16-bit or float")
-
-
-def load_image(path: PathLike) -> np.ndarray:
-    """Load an image file as ``uint8 [H, W, 3]`` RGB.
-
-    Behaviour, made explicit rather than left to OpenCV flags:
-
-    - the file is decoded with ``cv2.IMREAD_UNCHANGED`` (which does not apply EXIF orientation for
-      JPEG, PNG or WebP), then the EXIF orientation tag (JPEG APP1, PNG eXIf, WebP EXIF) is applied
-      here, so the result is the upright image whatever the OpenCV version. For TIFF the orientation
-      tag is applied by OpenCV's TIFF decoder itself. The result matches
-      ``PIL.ImageOps.exif_transpose`` (upstream VGGT, using plain ``Image.open``, ignores EXIF
-      orientation for JPEG/PNG/WebP);
-    - an alpha channel (RGBA, gray+alpha) is composited onto **white**;
-    - grayscale is replicated to three channels;
-    - 16-bit images are scaled to 8 bit (``round(v / 257)``); float images are taken as [0, 1].
-
-    Args:
-        path: image file (jpg, png, bmp, tiff, webp, or anything else OpenCV decodes).
-
-    Returns:
-        ``uint8 [H, W, 3]`` RGB array.
-
-    Raises:
-        ValueError: the file is missing, unreadable, empty, not an image or corrupt.
-        TypeError: ``path`` is not a path.
-    """
+def _check_file(path: PathLike) -> str:
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"path must be a str or os.PathLike; got {type(path).__name__}")
     path = os.fspath(path)
@@ -201,41 +81,99 @@ def load_image(path: PathLike) -> np.ndarray:
     if os.path.isdir(path):
         raise ValueError(f"image {path!r} is a directory, not an image file")
     try:
-        with open(path, "rb") as fh:
-            data = fh.read()
+        if os.path.getsize(path) == 0:
+            raise ValueError(f"image {path!r} is an empty file")
     except OSError as exc:
         raise ValueError(f"image {path!r} could not be read: {exc.strerror or exc}") from None
-    if not data:
-        raise ValueError(f"image {path!r} is an empty file")
+    return path
 
+
+def _open(path: str) -> Image.Image:
+    """``Image.open`` with its failures as ValueErrors naming the file (decoding is lazy: see :func:`_decode`)."""
     try:
-        arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    except cv2.error:
-        arr = None
-    if arr is None or arr.size == 0:
-        raise ValueError(f"image {path!r} could not be decoded: not a supported image format, or the file is corrupt")
+        return Image.open(path)
+    except Image.DecompressionBombError as exc:
+        raise ValueError(
+            f"image {path!r} is larger than Pillow's decompression-bomb limit ({exc}); "
+            "resize it, or raise PIL.Image.MAX_IMAGE_PIXELS if you trust the file"
+        ) from None
+    except UnidentifiedImageError:
+        raise ValueError(f"image {path!r} could not be decoded: not a supported image format, or the file is corrupt") from None
+    except OSError as exc:
+        raise ValueError(f"image {path!r} could not be read: {exc.strerror or exc}") from None
 
-    if arr.ndim == 2:
-        arr = arr[:, :, None]  # [H, W, 1]
-    channels = arr.shape[2]
-    if channels not in (1, 2, 3, 4):
-        raise ValueError(f"image {path!r} has {channels} channels; expected 1 to 4")
 
-    if arr.dtype == np.uint8 and channels in (1, 3):
-        rgb = arr if channels == 3 else np.repeat(arr, 3, axis=2)  # [H, W, 3] uint8
-        rgb = rgb[:, :, ::-1] if channels == 3 else rgb  # BGR -> RGB
-    else:
-        img = _to_unit_float(arr, path)  # [H, W, C] float32
-        if channels in (2, 4):  # composite onto white
-            alpha = img[:, :, -1:]
-            img = img[:, :, :-1] * alpha + (1.0 - alpha)
-        if img.shape[2] == 1:
-            img = np.repeat(img, 3, axis=2)
-        else:
-            img = img[:, :, ::-1]  # BGR -> RGB
-        rgb = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)  # [H, W, 3]
+def _orientation(img: Image.Image) -> int:
+    """The EXIF orientation tag (1..8) of an opened image; 1 when absent or malformed."""
+    try:
+        value = img.getexif().get(0x0112, 1)
+    except Exception:  # a malformed EXIF block is no orientation, as in exif_transpose
+        return 1
+    return value if isinstance(value, int) and 1 <= value <= 8 else 1
 
-    return _apply_orientation(rgb, _exif_orientation(data))
+
+def image_hw(path: PathLike) -> Tuple[int, int]:
+    """``(H, W)`` of an image file as :func:`load_image` returns it (EXIF orientation applied), from its
+    header only: the pixels are not decoded."""
+    path = _check_file(path)
+    with _open(path) as img:
+        w, h = img.size
+        return (w, h) if _orientation(img) in (5, 6, 7, 8) else (h, w)
+
+
+def _to_rgb(img: Image.Image) -> Image.Image:
+    """Upstream's conversion (RGBA onto white, then ``convert("RGB")``), and the cases it gets wrong
+    (module docstring) done right."""
+    mode = img.mode
+    if mode in _DEEP_INT:
+        arr = np.asarray(img.convert("I"), dtype=np.float64)  # [H, W], 0..65535
+        img = Image.fromarray(np.clip(np.round(arr / 257.0), 0, 255).astype(np.uint8), "L")
+    elif mode == "F":
+        arr = np.nan_to_num(np.asarray(img, dtype=np.float64))  # [H, W]
+        img = Image.fromarray(np.clip(np.round(arr * 255.0), 0, 255).astype(np.uint8), "L")
+    elif mode in _OTHER_ALPHA or (mode in ("P", "L", "RGB") and "transparency" in img.info):
+        img = img.convert("RGBA")
+    if img.mode == "RGBA":  # upstream: alpha_composite onto an opaque white background
+        img = Image.alpha_composite(Image.new("RGBA", img.size, (255, 255, 255, 255)), img)
+    return img.convert("RGB")
+
+
+def _decode(path: str) -> Image.Image:
+    """The upright RGB image of a file (decoded; the file is closed)."""
+    with _open(path) as img:
+        try:
+            img.load()
+            if _orientation(img) != 1:
+                img = ImageOps.exif_transpose(img)
+            return _to_rgb(img)
+        except Image.DecompressionBombError as exc:
+            raise ValueError(f"image {path!r} is larger than Pillow's decompression-bomb limit ({exc})") from None
+        except (OSError, SyntaxError, ValueError) as exc:  # truncated or broken data (Pillow's own errors)
+            raise ValueError(f"image {path!r} could not be decoded: the file is corrupt or truncated ({exc})") from None
+
+
+def load_image(path: PathLike) -> np.ndarray:
+    """Load an image file as ``uint8 [H, W, 3]`` RGB, decoded as upstream VGGT decodes it.
+
+    - decoded with Pillow (``Image.open``), as upstream;
+    - RGBA is composited onto **white** (``Image.alpha_composite``), then ``convert("RGB")``, as upstream
+      (greyscale is replicated to three channels, palettes expanded, CMYK converted);
+    - the EXIF orientation tag is applied (``PIL.ImageOps.exif_transpose``): upstream ignores it;
+    - other alpha channels are composited onto white, and 16-bit greyscale is scaled to 8 bit, where
+      upstream's ``convert("RGB")`` drops or saturates them (module docstring).
+
+    Args:
+        path: image file (jpg, png, bmp, tiff, webp, or anything else Pillow decodes).
+
+    Returns:
+        ``uint8 [H, W, 3]`` RGB array.
+
+    Raises:
+        ValueError: the file is missing, unreadable, empty, not an image, corrupt or truncated, or above
+            Pillow's decompression-bomb pixel limit.
+        TypeError: ``path`` is not a path.
+    """
+    return np.asarray(_decode(_check_file(path)))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -417,11 +355,9 @@ class PreprocessInfo:
         return torch.stack((x, y), -1) if isinstance(xy, torch.Tensor) else np.stack((x, y), -1)
 
 
-def _check_sizes(mode: str, target_size: int, patch_size: int, resample: str) -> None:
+def _check_sizes(mode: str, target_size: int, patch_size: int) -> None:
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
-    if resample not in _RESAMPLE:
-        raise ValueError(f"resample must be one of {_RESAMPLE}; got {resample!r}")
     for name, value in (("patch_size", patch_size), ("target_size", target_size)):
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise ValueError(f"{name} must be a positive int; got {value!r}")
@@ -433,7 +369,7 @@ def _check_sizes(mode: str, target_size: int, patch_size: int, resample: str) ->
 
 
 def _as_hwc(image: ImageLike, index: int) -> np.ndarray:
-    """One input image -> ``[H, W, 3]`` uint8 or float32 numpy array."""
+    """One input image -> ``[H, W, 3]`` uint8 numpy array (float checked to lie in [0, 1], then rounded to 8 bit)."""
     if isinstance(image, torch.Tensor):
         if image.ndim != 3 or image.shape[0] != 3:
             raise ValueError(f"images[{index}] as a torch tensor must be [3, H, W]; got {tuple(image.shape)}")
@@ -451,42 +387,45 @@ def _as_hwc(image: ImageLike, index: int) -> np.ndarray:
     if arr.dtype == np.uint8:
         return np.ascontiguousarray(arr)
     if np.issubdtype(arr.dtype, np.floating):
-        return np.ascontiguousarray(arr, dtype=np.float32)
+        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        if not np.isfinite(arr).all():
+            raise ValueError(f"images[{index}] holds NaN or infinite values")
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo < 0.0 or hi > 1.0:
+            raise ValueError(
+                f"images[{index}] is float with values in [{lo:g}, {hi:g}]; float images must be in [0, 1] "
+                "(divide 8-bit values by 255, or pass them as uint8)"
+            )
+        return np.round(arr * 255.0).astype(np.uint8)  # upstream's pipeline is 8-bit throughout
     raise ValueError(f"images[{index}] must be uint8 in [0, 255] or float in [0, 1]; got dtype {arr.dtype}")
 
 
-def _resize(img: np.ndarray, new_hw: Tuple[int, int], resample: str) -> torch.Tensor:
-    """``[H, W, 3]`` uint8/float32 -> ``[3, h, w]`` float32 in [0, 1] (uint8 input stays on the 1/255 grid)."""
+def _resize(img: np.ndarray, new_hw: Tuple[int, int]) -> torch.Tensor:
+    """``[H, W, 3]`` uint8 -> ``[3, h, w]`` float32 in [0, 1]: Pillow's BICUBIC on the RGB image, then / 255
+    as upstream's ``ToTensor`` (the values lie on the 1/255 grid)."""
     h, w = new_hw
-    is_u8 = img.dtype == np.uint8
-    if resample == "cv2":
-        out = cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC)  # [h, w, 3], saturated for uint8
-        t = torch.from_numpy(np.ascontiguousarray(out)).permute(2, 0, 1).float()  # [3, h, w]
-        return t / 255.0 if is_u8 else t.clamp_(0.0, 1.0)
-    t = torch.from_numpy(img).permute(2, 0, 1)[None].float()  # [1, 3, H, W]
-    if (h, w) != tuple(img.shape[:2]):
-        t = F.interpolate(t, size=(h, w), mode="bicubic", align_corners=False, antialias=True)
-    t = t[0]  # [3, h, w]
-    return t.round_().clamp_(0.0, 255.0) / 255.0 if is_u8 else t.clamp_(0.0, 1.0)
+    out = np.asarray(Image.fromarray(img, "RGB").resize((w, h), Image.Resampling.BICUBIC))  # [h, w, 3]
+    return torch.from_numpy(out.copy()).permute(2, 0, 1).float().div_(255.0)  # [3, h, w]
 
 
 def resized_hw(original_hw: Tuple[int, int], mode: str, target_size: int, patch_size: int) -> Tuple[int, int]:
     """``(h, w)`` an image of ``original_hw`` is resized to (before any crop or padding; see
-    :func:`preprocess_images`). In ``"crop"`` mode the output height is ``min(h, target_size)``."""
+    :func:`preprocess_images`). In ``"crop"`` mode the output height is ``min(h, target_size)``.
+
+    Upstream's arithmetic, operation for operation (``round(h * (target / w) / patch) * patch``: a
+    different order of the float operations can round a size the other way), with at least one patch."""
     h0, w0 = original_hw
     if mode == "crop" or w0 >= h0:
-        return max(patch_size, round(h0 * target_size / w0 / patch_size) * patch_size), target_size
-    return target_size, max(patch_size, round(w0 * target_size / h0 / patch_size) * patch_size)
+        return max(patch_size, round(h0 * (target_size / w0) / patch_size) * patch_size), target_size
+    return target_size, max(patch_size, round(w0 * (target_size / h0) / patch_size) * patch_size)
 
 
-def _process_one(
-    img: np.ndarray, mode: str, target_size: int, patch_size: int, resample: str
-) -> Tuple[torch.Tensor, dict]:
+def _process_one(img: np.ndarray, mode: str, target_size: int, patch_size: int) -> Tuple[torch.Tensor, dict]:
     """``[H, W, 3]`` image -> (``[3, h, w]`` float32, fields of its PreprocessInfo before batching)."""
     h0, w0 = img.shape[:2]
     new_h, new_w = resized_hw((h0, w0), mode, target_size, patch_size)
 
-    t = _resize(img, (new_h, new_w), resample)  # [3, new_h, new_w]
+    t = _resize(img, (new_h, new_w))  # [3, new_h, new_w]
     crop_top = pad_top = pad_left = 0
     if mode == "crop" and new_h > target_size:
         crop_top = (new_h - target_size) // 2
@@ -533,13 +472,12 @@ def preprocess_images(
     mode: str = "crop",
     target_size: int = 518,
     patch_size: int = 14,
-    resample: str = "antialias",
     *,
     return_info: bool = False,
 ) -> Preprocessed:
-    """Resize images for VGGT (SPEC 9.1); with ``return_info``, also report how each was mapped.
+    """Resize images for VGGT as upstream does (SPEC 9.1); with ``return_info``, also report how each was mapped.
 
-    - ``"crop"``: width -> ``target_size``, height -> ``round(h * target / w / patch) * patch``
+    - ``"crop"``: width -> ``target_size``, height -> ``round(h * (target / w) / patch) * patch``
       (Python ``round``, halves to even; at least one patch); if that height exceeds
       ``target_size`` the rows are centre-cropped to ``target_size`` (top = excess // 2).
     - ``"pad"``: the longer side -> ``target_size``, the shorter side rounded the same way; then
@@ -547,23 +485,29 @@ def preprocess_images(
     - If the results differ in size, each is padded with white, centred the same way, to the
       largest H and W, and a warning is logged.
 
-    The bicubic resize is not bit-identical to upstream's PIL BICUBIC (see the module docstring
-    for ``resample``).
+    The contract by input type:
+
+    - **uint8** (``[H, W, 3]`` numpy or ``[3, H, W]`` torch): resized with Pillow's BICUBIC as an RGB image
+      and divided by 255, so the values lie on the 1/255 grid and equal, with ``torch.equal``, upstream's
+      tensor for a file that decodes to these pixels (``np.asarray(Image.open(f).convert("RGB"))``).
+    - **float** in [0, 1] (any float dtype; values outside [0, 1], NaN or inf are refused): rounded to
+      8 bit (``round(x * 255)``) first, then as uint8. Upstream's pipeline is 8-bit throughout (Pillow
+      rounds and clips between the resize's two passes), so an image that came from an 8-bit file (``x / 255``)
+      gives exactly upstream's tensor; precision finer than 1/255 is not kept. (Resizing the float values
+      directly would differ from upstream's tensor by up to 14/255, mean 0.35/255, on the reference photos.)
 
     Args:
-        images: sequence of ``[H, W, 3]`` RGB numpy arrays (uint8, or float in [0, 1]) or
-            ``[3, H, W]`` torch tensors (uint8, or float in [0, 1]; moved to the CPU).
+        images: sequence of ``[H, W, 3]`` RGB numpy arrays or ``[3, H, W]`` torch tensors (moved to the CPU).
         mode: ``"crop"`` or ``"pad"``.
         target_size: output width (crop) or side (pad); a multiple of ``patch_size``.
         patch_size: the model's patch size.
-        resample: ``"antialias"`` (default, PIL-like) or ``"cv2"`` (``cv2.INTER_CUBIC``).
         return_info: also return one :class:`PreprocessInfo` per image.
 
     Returns:
         ``images [N, 3, H, W]`` float32 in [0, 1] on the CPU; with ``return_info``,
         ``(images, infos)``.
     """
-    _check_sizes(mode, target_size, patch_size, resample)
+    _check_sizes(mode, target_size, patch_size)
     if isinstance(images, (np.ndarray, torch.Tensor)) or not isinstance(images, Sequence):
         raise TypeError(
             f"images must be a sequence (list/tuple) of images; got {type(images).__name__}"
@@ -571,8 +515,9 @@ def preprocess_images(
         )
     if len(images) == 0:
         raise ValueError("images must contain at least one image; got an empty sequence")
-    out, infos = _assemble([_process_one(_as_hwc(image, n), mode, target_size, patch_size, resample)
-                            for n, image in enumerate(images)], mode)
+    out, infos = _assemble(
+        [_process_one(_as_hwc(image, n), mode, target_size, patch_size) for n, image in enumerate(images)], mode
+    )
     return (out, infos) if return_info else out
 
 
@@ -588,20 +533,48 @@ def _check_paths(image_path_list: Sequence[PathLike]) -> List[str]:
     return paths
 
 
-def load_and_preprocess_images(image_path_list: Sequence[PathLike], mode: str = "crop", target_size: int = 518,
-                               patch_size: int = 14, resample: str = "antialias", *,
-                               return_info: bool = False) -> Preprocessed:
-    """:func:`load_image` on each path, then :func:`preprocess_images` (SPEC 9.1): no batch dimension.
+#: Default number of decoding threads of :func:`load_and_preprocess_images` (at most this many, at most the CPUs).
+DEFAULT_WORKERS = 8
+
+
+def load_and_preprocess_images(
+    image_path_list: Sequence[PathLike],
+    mode: str = "crop",
+    target_size: int = 518,
+    patch_size: int = 14,
+    *,
+    return_info: bool = False,
+    num_workers: Optional[int] = None,
+) -> Preprocessed:
+    """Upstream's ``load_and_preprocess_images``: :func:`load_image` on each path, then
+    :func:`preprocess_images` (SPEC 9.1); equal to upstream's tensor (``torch.equal``) but for EXIF
+    orientation (module docstring). No batch dimension.
 
     Args:
         image_path_list: image file paths (see :func:`list_images`).
-        mode, target_size, patch_size, resample, return_info: as in :func:`preprocess_images`.
+        mode, target_size, patch_size, return_info: as in :func:`preprocess_images`.
+        num_workers: decoding threads (default ``min(DEFAULT_WORKERS, os.cpu_count())``; 1 decodes in the
+            calling thread). The result does not depend on it; each thread holds one full-resolution image
+            at a time.
 
     Returns:
         ``images [N, 3, H, W]`` float32 in [0, 1]; with ``return_info``, ``(images, infos)``.
     """
-    _check_sizes(mode, target_size, patch_size, resample)
+    _check_sizes(mode, target_size, patch_size)
     paths = _check_paths(image_path_list)
-    # Each image is resized right after decoding, so only one full-resolution image is held at a time.
-    out, infos = _assemble([_process_one(load_image(p), mode, target_size, patch_size, resample) for p in paths], mode)
+    if num_workers is None:
+        num_workers = min(DEFAULT_WORKERS, os.cpu_count() or 1)
+    if not isinstance(num_workers, int) or isinstance(num_workers, bool) or num_workers < 1:
+        raise ValueError(f"num_workers must be a positive int or None; got {num_workers!r}")
+
+    def one(path: PathLike) -> Tuple[torch.Tensor, dict]:  # decoded and resized at once: one full image held
+        return _process_one(load_image(path), mode, target_size, patch_size)
+
+    workers = min(num_workers, len(paths))
+    if workers == 1:
+        items = [one(p) for p in paths]
+    else:
+        with ThreadPoolExecutor(workers, thread_name_prefix="litevggt-load") as pool:
+            items = list(pool.map(one, paths))  # in order; the first failing path's error is raised
+    out, infos = _assemble(items, mode)
     return (out, infos) if return_info else out
