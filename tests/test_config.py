@@ -110,3 +110,24 @@ def test_shipped_config_files_match_the_dataclasses():
         data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         assert MergeConfig(**data) == MergeConfig.preset(name), name
         assert set(data) == {f.name for f in dataclasses.fields(MergeConfig)}
+
+
+@pytest.mark.parametrize("kwargs, what", [
+    ({"img_size": 13}, r"VGGTConfig.img_size \(13\) must be a multiple of patch_size \(14\); nearest: 14"),
+    ({"img_size": 520}, r"img_size \(520\) must be a multiple of patch_size \(14\); nearest: 518"),
+    ({"img_size": 56, "patch_size": 8}, r"img_size \(56\).*|DinoConfig.img_size \(518\) must be a multiple of patch_size \(8\)"),
+])
+def test_image_size_must_be_a_multiple_of_the_patch_size(kwargs, what):
+    with pytest.raises(ValueError, match=what):
+        VGGTConfig(**kwargs)
+
+
+def test_anchor_stride_sequences_are_stored_as_tuples_and_the_rest_refused():
+    """A two-int list (YAML, JSON) is the same configuration as the tuple; other shapes and types are refused."""
+    from litevggt import MergeConfig
+
+    assert MergeConfig(anchor_stride=[2, 3]) == MergeConfig(anchor_stride=(2, 3))
+    assert hash(MergeConfig(anchor_stride=[2, 3])) == hash(MergeConfig(anchor_stride=(2, 3)))
+    for bad in (2, [2], [2, 2, 2], [2.0, 2], [True, 2], "22", (0, 2)):
+        with pytest.raises(ValueError, match="anchor_stride must be two ints >= 1"):
+            MergeConfig(anchor_stride=bad)

@@ -249,3 +249,17 @@ def test_size_weighted_channel_mode_equals_mask_mode(tiny_model, images):
         torch.testing.assert_close(chan[k], mask[k], rtol=1e-4, atol=1e-4)
     plain = outputs(LiteVGGT.from_vggt(tiny_model, MergeConfig()), images)
     assert not torch.allclose(plain["depth"], mask["depth"], rtol=1e-4, atol=1e-4)
+
+
+def test_kept_fraction_refuses_a_layer_the_model_does_not_have():
+    from conftest import random_tiny
+
+    model = random_tiny(litevggt.MergeConfig())
+    with torch.no_grad():
+        model(torch.rand(3, 3, 28, 42))
+    stats = model.last_merge_stats
+    n = model.config.depth
+    assert stats.num_layers == n and 0 < stats.kept_fraction(n - 1) < 1 and stats.kept_fraction(0) < 1
+    for bad in (n, 99, -1, 1.5, True):
+        with pytest.raises(ValueError, match=rf"global layer of the model, an int in \[0, {n}\); got"):
+            stats.kept_fraction(bad)

@@ -147,6 +147,11 @@ class VGGTConfig:
             self.embed_dim % self.num_heads == 0,
             f"VGGTConfig.embed_dim ({self.embed_dim}) must be divisible by num_heads ({self.num_heads})",
         )
+        require(
+            self.img_size % self.patch_size == 0,
+            f"VGGTConfig.img_size ({self.img_size}) must be a multiple of patch_size ({self.patch_size}); "
+            f"nearest: {max(self.patch_size, round(self.img_size / self.patch_size) * self.patch_size)}",
+        )
         head_dim = self.embed_dim // self.num_heads
         require(self.rope_freq <= 0 or head_dim % 4 == 0, f"2D RoPE needs a head dim divisible by 4; got {head_dim}")
         require(
@@ -166,6 +171,10 @@ class VGGTConfig:
         require(
             self.patch_embed in PATCH_EMBEDS,
             f"VGGTConfig.patch_embed must be one of {', '.join(map(repr, PATCH_EMBEDS))}; got {self.patch_embed!r}",
+        )
+        require(
+            self.patch_embed != "dinov2" or self.dino.img_size % self.patch_size == 0,
+            f"DinoConfig.img_size ({self.dino.img_size}) must be a multiple of patch_size ({self.patch_size})",
         )
         require(
             self.patch_embed != "dinov2" or self.dino.embed_dim == self.embed_dim,

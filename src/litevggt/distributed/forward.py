@@ -172,6 +172,8 @@ class ShardedVGGT:
 
         t0 = time.perf_counter()
         out = model.forward_with(images, query_points, keep_all_layers, trunk, runner=runner, frames=sc)
+        if plans is not None:
+            plans.stats.num_layers = len(agg.global_blocks)
         stats.forward_s = time.perf_counter() - t0
         if plans is not None:
             st = plans.stats

@@ -121,6 +121,7 @@ class MergingAggregatorMixin:
             try:
                 return super().forward(images, *args, **kwargs)  # type: ignore[misc]
             finally:
+                ctx.stats.num_layers = len(self.global_blocks)
                 self.last_merge_stats = ctx.stats
         blocks = list(self.global_blocks)
         for blk in blocks:
@@ -131,6 +132,7 @@ class MergingAggregatorMixin:
             for blk in blocks:
                 if _CTX_ATTR in blk.__dict__:
                     delattr(blk, _CTX_ATTR)
+            ctx.stats.num_layers = len(blocks)
             self.last_merge_stats = ctx.stats
 
 

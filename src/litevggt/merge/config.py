@@ -74,6 +74,8 @@ class MergeConfig:
             tokens) that are never merged. Used by ``"ga"`` only; ``"naive"`` protects nothing.
         anchor_stride: cell size ``(rows, cols)`` on the patch grid; frames >= 1 get one destination
             per cell. At grid sizes that are not multiples, the last row/column of cells is partial.
+            Any two-int sequence is taken and stored as a tuple (YAML and JSON configs give lists);
+            anything else (one int, three ints, floats, bools) is refused.
         recompute_layers: global layers at which the plan (partition + matching) is rebuilt; the
             layers in between reuse the latest plan. Strictly increasing, first entry ==
             ``start_layer``. ``None`` = no caching: a fresh plan at every merged layer.

@@ -43,6 +43,7 @@ from enum import IntEnum
 import torch
 import torch.nn.functional as F
 
+from ..validation import is_plain_int
 from .config import MergeConfig
 from .ga import ga_map
 
@@ -592,6 +593,7 @@ class ForwardStats:
     plan_time_s: float = 0.0  # host wall time of GA map + partition + matching (on CUDA: up to the
     # plan's own host synchronisations, so asynchronous kernels may be undercounted)
     plans: dict[int, "MergePlan"] = field(default_factory=dict, repr=False)  # plan layer -> its plan
+    num_layers: int | None = None  # global layers of the model (set when the forward ends)
 
     @property
     def plan_computations(self) -> int:
@@ -603,6 +605,14 @@ class ForwardStats:
         return {layer: plan.stats().as_dict() for layer, plan in self.plans.items()}
 
     def kept_fraction(self, layer: int) -> float:
+        """Share of the tokens that entered global layer ``layer``'s attention (1.0 where it did not merge).
+
+        Raises:
+            ValueError: ``layer`` is not a global layer of the model (``0 <= layer < num_layers``).
+        """
+        if not is_plain_int(layer) or layer < 0 or (self.num_layers is not None and layer >= self.num_layers):
+            where = f"[0, {self.num_layers})" if self.num_layers is not None else ">= 0"
+            raise ValueError(f"layer must be a global layer of the model, an int in {where}; got {layer!r}")
         return self.tokens_per_layer.get(layer, self.total_tokens) / max(1, self.total_tokens)
 
     def to_dict(self) -> dict[str, object]:
