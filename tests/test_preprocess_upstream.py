@@ -172,11 +172,19 @@ def test_reconstruct_feeds_the_model_upstreams_tensor(case, mode, tmp_path, caps
     _reconstruct(_copy(case, tmp_path / case), tmp_path / "out", capsys, *flags)
     fed, ref = feed.single(), upstream(case, mode)
     assert torch.equal(fed, ref), describe(fed, ref)
-    if mode == "pad":  # the white borders give no points
-        summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-        H, W = ref.shape[-2:]
-        borders = sum(int(((ref[i] == 1).all(0)).sum()) for i in range(ref.shape[0]))
-        assert summary["points"]["dense"] <= ref.shape[0] * H * W - borders
+    if mode == "pad":  # the white borders give no points: the dense cloud is the content's confident pixels
+        out = tmp_path / "out"
+        summary = json.loads((out / "summary.json").read_text())
+        conf = np.stack([np.load(out / "conf" / f"{f.stem}.npy") for f in files(case)])  # [S, H, W]
+        content = np.zeros(conf.shape, dtype=bool)
+        for i, f in enumerate(files(case)):
+            w, h = Image.open(f).size  # upstream's pad-mode sizes: the longer side 518, the other rounded
+            nh, nw = (round(h * (518 / w) / 14) * 14, 518) if w >= h else (518, round(w * (518 / h) / 14) * 14)
+            top, left = (518 - nh) // 2, (518 - nw) // 2
+            content[i, top : top + nh, left : left + nw] = True
+        assert ref.permute(0, 2, 3, 1)[torch.from_numpy(~content)].eq(1).all()  # outside: upstream's white
+        kept = conf[content] >= np.percentile(conf[content], summary["points"]["conf_threshold"])
+        assert summary["points"]["dense"] == int(kept.sum())
 
 
 def test_reconstruct_list_file_keeps_its_order(tmp_path, capsys, monkeypatch):
