@@ -13,6 +13,7 @@ from .geometry import (
 from .images import (
     IMAGE_EXTENSIONS,
     PreprocessInfo,
+    image_hw,
     is_image_file,
     list_images,
     load_and_preprocess_images,
@@ -32,6 +33,7 @@ __all__ = [
     "unproject_depth_map_to_point_map",
     "IMAGE_EXTENSIONS",
     "PreprocessInfo",
+    "image_hw",
     "is_image_file",
     "list_images",
     "load_and_preprocess_images",

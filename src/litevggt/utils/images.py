@@ -1,16 +1,16 @@
 """Image loading, listing and VGGT preprocessing (SPEC 9.1): upstream VGGT's pixels, bit for bit.
 
-- :func:`load_image` decodes one file into ``uint8 [H, W, 3]`` RGB with Pillow, as upstream's
+- `load_image` decodes one file into ``uint8 [H, W, 3]`` RGB with Pillow, as upstream's
   ``vggt.utils.load_fn.load_and_preprocess_images`` does (RGBA composited onto white, then
   ``convert("RGB")``), with EXIF orientation applied.
-- :func:`preprocess_images` turns images of any size into ``[N, 3, H, W]`` float32 in [0, 1] with
+- `preprocess_images` turns images of any size into ``[N, 3, H, W]`` float32 in [0, 1] with
   H and W multiples of the patch size ("crop" or "pad" mode), resized with Pillow's BICUBIC filter as
-  upstream does; with ``return_info=True`` also the per-image :class:`PreprocessInfo` that maps processed
-  pixels back to the original image. :func:`load_and_preprocess_images` does the same from image files
+  upstream does; with ``return_info=True`` also the per-image `PreprocessInfo` that maps processed
+  pixels back to the original image. `load_and_preprocess_images` does the same from image files
   (decoding and resizing in a few threads: Pillow releases the GIL, and the pixels do not depend on the
   thread count).
-- :func:`list_images` expands a folder, a glob pattern or a text file of paths; :func:`natural_key`
-  is its sort order and :data:`IMAGE_EXTENSIONS` the files it takes (the evaluation readers use both).
+- `list_images` expands a folder, a glob pattern or a text file of paths; `natural_key`
+  is its sort order and `IMAGE_EXTENSIONS` the files it takes (the evaluation readers use both).
 
 Equal to upstream (``facebookresearch/vggt`` ``load_and_preprocess_images``, checked with ``torch.equal``
 against its outputs on JPEG, PNG, RGBA, greyscale, enlarged and mixed-size files in both modes,
@@ -89,7 +89,7 @@ def _check_file(path: PathLike) -> str:
 
 
 def _open(path: str) -> Image.Image:
-    """``Image.open`` with its failures as ValueErrors naming the file (decoding is lazy: see :func:`_decode`)."""
+    """``Image.open`` with its failures as ValueErrors naming the file (decoding is lazy: see `_decode`)."""
     try:
         return Image.open(path)
     except Image.DecompressionBombError as exc:
@@ -113,7 +113,7 @@ def _orientation(img: Image.Image) -> int:
 
 
 def image_hw(path: PathLike) -> Tuple[int, int]:
-    """``(H, W)`` of an image file as :func:`load_image` returns it (EXIF orientation applied), from its
+    """``(H, W)`` of an image file as `load_image` returns it (EXIF orientation applied), from its
     header only: the pixels are not decoded."""
     path = _check_file(path)
     with _open(path) as img:
@@ -187,7 +187,7 @@ def natural_key(text: str) -> Tuple:
 
 
 def is_image_file(path: PathLike) -> bool:
-    """Whether ``path`` has one of :data:`IMAGE_EXTENSIONS` (any case); the file itself is not opened."""
+    """Whether ``path`` has one of `IMAGE_EXTENSIONS` (any case); the file itself is not opened."""
     return Path(path).suffix.lower() in IMAGE_EXTENSIONS
 
 
@@ -219,7 +219,8 @@ def list_images(source: PathLike) -> List[Path]:
 
     Raises:
         ValueError: the source does not exist, lists missing files, is not a text file, or yields
-        no images.
+            no images.
+        TypeError: ``source`` is not a path.
     """
     if not isinstance(source, (str, os.PathLike)):
         raise TypeError(
@@ -325,7 +326,7 @@ class PreprocessInfo:
 
         Pixel centres at integer coordinates on both sides: ``fx' = fx / sx``, ``cx' = (cx + ox + 0.5) / sx - 0.5``
         with ``ox = crop_left - pad_left`` (and the same for y), so that a 3D point projected with the
-        returned matrix lands on :meth:`processed_to_original` of its processed-image pixel.
+        returned matrix lands on `processed_to_original` of its processed-image pixel.
         """
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
@@ -410,7 +411,7 @@ def _resize(img: np.ndarray, new_hw: Tuple[int, int]) -> torch.Tensor:
 
 def resized_hw(original_hw: Tuple[int, int], mode: str, target_size: int, patch_size: int) -> Tuple[int, int]:
     """``(h, w)`` an image of ``original_hw`` is resized to (before any crop or padding; see
-    :func:`preprocess_images`). In ``"crop"`` mode the output height is ``min(h, target_size)``.
+    `preprocess_images`). In ``"crop"`` mode the output height is ``min(h, target_size)``.
 
     Upstream's arithmetic, operation for operation (``round(h * (target / w) / patch) * patch``: a
     different order of the float operations can round a size the other way), with at least one patch."""
@@ -501,7 +502,7 @@ def preprocess_images(
         mode: ``"crop"`` or ``"pad"``.
         target_size: output width (crop) or side (pad); a multiple of ``patch_size``.
         patch_size: the model's patch size.
-        return_info: also return one :class:`PreprocessInfo` per image.
+        return_info: also return one `PreprocessInfo` per image.
 
     Returns:
         ``images [N, 3, H, W]`` float32 in [0, 1] on the CPU; with ``return_info``,
@@ -533,7 +534,7 @@ def _check_paths(image_path_list: Sequence[PathLike]) -> List[str]:
     return paths
 
 
-#: Default number of decoding threads of :func:`load_and_preprocess_images` (at most this many, at most the CPUs).
+#: Default number of decoding threads of `load_and_preprocess_images` (at most this many, at most the CPUs).
 DEFAULT_WORKERS = 8
 
 
@@ -546,13 +547,16 @@ def load_and_preprocess_images(
     return_info: bool = False,
     num_workers: Optional[int] = None,
 ) -> Preprocessed:
-    """Upstream's ``load_and_preprocess_images``: :func:`load_image` on each path, then
-    :func:`preprocess_images` (SPEC 9.1); equal to upstream's tensor (``torch.equal``) but for EXIF
+    """Upstream's ``load_and_preprocess_images``: `load_image` on each path, then
+    `preprocess_images` (SPEC 9.1); equal to upstream's tensor (``torch.equal``) but for EXIF
     orientation (module docstring). No batch dimension.
 
     Args:
-        image_path_list: image file paths (see :func:`list_images`).
-        mode, target_size, patch_size, return_info: as in :func:`preprocess_images`.
+        image_path_list: image file paths (see `list_images`).
+        mode: ``"crop"`` or ``"pad"`` (as in `preprocess_images`).
+        target_size: output width (crop) or side (pad); a multiple of ``patch_size``.
+        patch_size: the model's patch size.
+        return_info: also return one `PreprocessInfo` per image.
         num_workers: decoding threads (default ``min(DEFAULT_WORKERS, os.cpu_count())``; 1 decodes in the
             calling thread). The result does not depend on it; each thread holds one full-resolution image
             at a time.
