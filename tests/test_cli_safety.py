@@ -80,7 +80,8 @@ def test_a_video_inside_out_survives_overwrite(earlier_result, tmp_path, capsys,
     _write_video(video)
     before = _digest(video)
     code, _, err = run(["reconstruct", str(video), "--out", str(rec), *TINY, "--overwrite"], capsys)
-    assert code == 2 and "INPUT" in err and "walk.avi" in err and len(err.strip().splitlines()) == 1, err
+    # refused by name: a file the result did not write (the manifest check), or an input inside --out
+    assert code == 2 and "walk.avi" in err and len(err.strip().splitlines()) == 1, err
     assert video.exists() and _digest(video) == before
     assert not _leftovers(tmp_path)
 
@@ -96,15 +97,14 @@ def test_a_list_file_inside_out_survives_overwrite(earlier_result, scene_dir, tm
 
 
 def test_a_link_into_out_is_caught(earlier_result, scene_dir, tmp_path, capsys, no_inference):
-    """The input named through a symbolic link that points into --out is still an input inside --out."""
+    """The input named through a symbolic link that points into --out (the result's own images/) is still an input
+    inside --out."""
     rec = _copy_result(earlier_result, tmp_path / "recA")
-    listing = rec / "list.txt"
-    listing.write_text("".join(f"{p}\n" for p in sorted(scene_dir.glob("*.png"))))
-    link = tmp_path / "list-link.txt"
-    link.symlink_to(listing)
+    link = tmp_path / "images-link"
+    link.symlink_to(rec / "images")
     code, _, err = run(["reconstruct", str(link), "--out", str(rec), *TINY, "--overwrite"], capsys)
-    assert code == 2 and "list-link.txt" in err, err
-    assert listing.exists()
+    assert code == 2 and "images-link" in err, err
+    assert any((rec / "images").iterdir())
 
 
 @pytest.mark.parametrize("flag", ["--ckpt", "--config"])
@@ -122,22 +122,32 @@ def test_ckpt_and_config_inside_out_survive_overwrite(flag, earlier_result, scen
         argv = ["--ckpt", str(named), "--config", str(config), "--resolution", str(RES)]
     before = _digest(named)
     code, _, err = run(["reconstruct", str(scene_dir), "--out", str(rec), *argv, "--overwrite"], capsys)
-    assert code == 2 and flag in err and named.name in err, err
+    assert code == 2 and named.name in err, err
     assert _digest(named) == before
+
+
+def test_an_input_that_is_part_of_the_result_survives_overwrite(earlier_result, tmp_path, capsys, no_inference):
+    """The result's own images/ (in its manifest) as INPUT: the inputs check names it before anything is replaced."""
+    rec = _copy_result(earlier_result, tmp_path / "recA")
+    before = {p.name: _digest(p) for p in (rec / "images").iterdir()}
+    code, _, err = run(["reconstruct", str(rec / "images"), "--out", str(rec), *TINY, "--overwrite"], capsys)
+    assert code == 2 and "INPUT" in err and "images" in err and len(err.strip().splitlines()) == 1, err
+    assert {p.name: _digest(p) for p in (rec / "images").iterdir()} == before
 
 
 # ---------------------------------------------------------------------------------------- 2. a symlinked --out
 def test_symlinked_out_replaces_the_targets_content_without_leftovers(earlier_result, scene_dir, tmp_path, capsys):
     real = _copy_result(earlier_result, tmp_path / "realres")
-    (real / "stale.txt").write_text("from an earlier run")
+    stale = sorted((real / "depth").glob("*.npy"))[-1]  # a frame the new run (--max-frames 2) does not write
     links = tmp_path / "links"
     links.mkdir()
     link = links / "linkres"
     link.symlink_to(real)
-    code, _, err = run(["reconstruct", str(scene_dir), "--out", str(link), *TINY, "--overwrite", "--quiet"], capsys)
+    code, _, err = run(["reconstruct", str(scene_dir), "--out", str(link), *TINY, "--overwrite", "--quiet",
+                        "--max-frames", "2"], capsys)
     assert code == 0, err
     assert link.is_symlink() and link.resolve() == real.resolve()  # the link is left as it was
-    assert (real / "summary.json").exists() and not (real / "stale.txt").exists()  # the target was replaced
+    assert (real / "summary.json").exists() and not stale.exists()  # the target was replaced as a whole
     assert not _leftovers(tmp_path, links)
 
 

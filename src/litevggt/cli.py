@@ -12,6 +12,7 @@ import errno
 import json
 import logging
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -177,22 +178,122 @@ def processed_hw(original_hw: tuple[int, int], resolution: int, patch: int = 14,
 RESULT_MARKER = "summary.json"
 
 
-def _is_litevggt_result(folder: Path) -> bool:
+def _result_manifest(folder: Path) -> list[str] | None:
+    """The files a litevggt result folder says it wrote (its summary.json's ``files``), or None when the folder
+    is not a result of ours (no summary.json, not ours, or no manifest)."""
     try:
-        return "litevggt_version" in json.loads((folder / RESULT_MARKER).read_text())
+        summary = json.loads((folder / RESULT_MARKER).read_text())
     except (OSError, ValueError, TypeError):
+        return None
+    files = summary.get("files") if isinstance(summary, dict) and "litevggt_version" in summary else None
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files) or RESULT_MARKER not in files:
+        return None
+    return files
+
+
+#: The temporary name of an atomic write of ours (litevggt.io.atomic_write): ``NAME.tmp-PID-XXXXXXXX``.
+_OUR_TEMP = re.compile(r"^(.+)\.tmp-\d+-[0-9a-f]{8}$")
+
+
+def _foreign_entries(folder: Path, manifest: Sequence[str]) -> list[str]:
+    """What ``folder`` holds beyond its manifest: files not listed, and folders that hold no listed file (relative
+    paths, sorted; links are not followed)."""
+    listed = set(manifest)
+    needed_dirs = {str(Path(f).parent) for f in manifest} | {str(p) for f in manifest for p in Path(f).parents}
+    out = []
+    for root, dirs, names in os.walk(folder):
+        rel_root = Path(root).relative_to(folder)
+        for n in names:
+            rel = str(rel_root / n) if str(rel_root) != "." else n
+            tmp = _OUR_TEMP.match(n)  # an atomic write of ours, interrupted: ours too
+            if rel not in listed and not (tmp and str(rel_root / tmp.group(1)).removeprefix("./") in listed):
+                out.append(rel)
+        for d in dirs:
+            rel = str(rel_root / d) if str(rel_root) != "." else d
+            if rel not in needed_dirs or (Path(root) / d).is_symlink():
+                out.append(rel + "/")
+        dirs[:] = [d for d in dirs if not (Path(root) / d).is_symlink()]
+    return sorted(out)
+
+
+def _shown(names: Sequence[str], n: int = 5) -> str:
+    return ", ".join(names[:n]) + (f", ... ({len(names)} in all)" if len(names) > n else "")
+
+
+#: Hidden sibling folders of a run: ``.NAME.litevggt-KIND-HOST-PID-XXXXXXXX`` (``.litevggt-...`` for long names).
+_SIBLING = re.compile(r"^\.(?:.+\.)?litevggt-(new|old|probe)-([0-9a-f]{8})-(\d+)-[0-9a-f]{8}$")
+
+
+def _host_tag() -> str:
+    import hashlib
+    import socket
+
+    return hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
         return False
+    except (PermissionError, OSError):
+        return True  # exists (another user's), or cannot tell: assume alive
+    return True
+
+
+def _tree_mib(path: Path) -> float:
+    total = 0
+    for root, _, names in os.walk(path):
+        for n in names:
+            try:
+                total += os.lstat(os.path.join(root, n)).st_size
+            except OSError:
+                pass
+    return total / 2**20
+
+
+def remove_stale_staging(parent: Path) -> list[Path]:
+    """Remove the hidden staging folders in ``parent`` that runs on this machine left when they were killed
+    (SIGKILL, the OOM killer: their process is gone); each is logged with its size. Returns what was removed."""
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return removed
+    host = _host_tag()
+    for p in entries:
+        m = _SIBLING.match(p.name)
+        if not m or not p.is_dir() or p.is_symlink() or m.group(2) != host or _pid_alive(int(m.group(3))):
+            continue
+        size = _tree_mib(p)
+        try:
+            shutil.rmtree(p)
+        except OSError as e:
+            logger.warning("could not remove %s, left by an interrupted run (process %s, %.0f MiB): %s; remove it by hand",
+                           p, m.group(3), size, e.strerror or e)
+            continue
+        logger.warning("removed %s, left by a run that was killed (process %s, %.0f MiB)", p, m.group(3), size)
+        removed.append(p)
+    return removed
 
 
 class ResultDir:
-    """The output folder, written as one result set.
+    """The output folder, written as one result set, without ever removing what is not ours.
 
     Everything is written into a fresh hidden sibling folder (``.NAME.litevggt-new-*``); `commit`
-    swaps it in with two renames (signals blocked in between). So an interrupted or failed run
+    swaps it in with renames (signals blocked in between). So an interrupted or failed run
     leaves the previous state untouched, and ``--overwrite`` replaces the previous result set as a
-    whole (no stale frames, no ``*.tmp-*`` files of interrupted runs). A non-empty folder that is
-    not a litevggt result (no ``summary.json`` of ours) is never replaced.
+    whole (no stale frames, no ``*.tmp-*`` files of interrupted runs).
 
+    - A result carries its manifest (``summary.json``'s ``files``). ``--overwrite`` replaces only a folder whose
+      every file is in its manifest; anything else in it (a user's notes, a folder) is named and the run refused.
+      A folder that is not a litevggt result is never replaced.
+    - The commit re-checks: a folder that appeared at ``--out`` during the run (another run's result, a user's
+      folder) or a result that changed is not replaced; the run refuses in one line and keeps its complete
+      result in a visible sibling folder (``NAME.unclaimed-*``), so no inference is lost.
+    - Staging folders carry this machine's tag and the process id; one whose process is gone (a run killed
+      with SIGKILL) is removed, with a log line, by the next run into the same parent folder.
+    - Parent folders created for ``--out`` are removed again (when still empty) if the run ends without a result.
     - A symbolic link as ``--out`` names its target: the target folder's content is replaced, the
       link stays as it was (a dangling link is refused).
     - The new folder gets the mode of the folder it replaces (a new one: the umask's default).
@@ -206,6 +307,7 @@ class ResultDir:
         self.staging_name: str | None = None  # kept after abort, to translate error messages
         self.committed = False
         self.mode: int | None = None  # of the folder a commit replaces (set by prepare)
+        self.created_parents: list[Path] = []  # made by prepare, deepest first
         if out.is_symlink():
             target = out.resolve()
             if not target.exists():
@@ -223,11 +325,26 @@ class ResultDir:
             raise UserError(f"--out {str(out)!r} is a mount point, which cannot be replaced as a whole; choose a "
                             "folder inside it")
         self.had_previous = self.path.is_dir() and any(self.path.iterdir())
+        self.identity: tuple[int, int] | None = None  # (device, inode) of the result a commit replaces
         if self.had_previous and not overwrite:
             raise UserError(f"output folder {str(out)!r} is not empty; pass --overwrite to replace its results")
-        if self.had_previous and not _is_litevggt_result(self.path):
-            raise UserError(f"output folder {str(out)!r} holds files that are not a litevggt result (no {RESULT_MARKER} "
-                            "written by litevggt); --overwrite replaces only earlier results: pick another --out")
+        if self.had_previous:
+            self._check_replaceable(self.path)
+            st = self.path.stat()
+            self.identity = (st.st_dev, st.st_ino)
+
+    def _check_replaceable(self, folder: Path) -> None:
+        """Refuse unless ``folder`` is a litevggt result holding nothing but its manifest's files."""
+        manifest = _result_manifest(folder)
+        if manifest is None:
+            raise UserError(f"output folder {str(self.out)!r} holds files that are not a litevggt result (no {RESULT_MARKER} "
+                            "with the list of files litevggt wrote); --overwrite replaces only earlier results: pick "
+                            "another --out")
+        foreign = _foreign_entries(folder, manifest)
+        if foreign:
+            raise UserError(f"output folder {str(self.out)!r} holds {len(foreign)} file(s) that its litevggt result did "
+                            f"not write ({_shown(foreign)}); --overwrite replaces only a result's own files: move them "
+                            "out or pick another --out")
 
     def check_inputs(self, paths: Sequence[Path | str | None], what: str = "the input") -> None:
         """Refuse the run if any of ``paths`` is --out or lies in it (a commit would remove it).
@@ -251,7 +368,12 @@ class ResultDir:
         """Create the staging folder, probe that the results can be written and swapped in, check free space."""
         parent = self.path.parent
         try:
+            p = parent
+            while not p.exists() and p != p.parent:
+                self.created_parents.append(p)
+                p = p.parent
             parent.mkdir(parents=True, exist_ok=True)
+            remove_stale_staging(parent)
             self.staging = _make_sibling(self.path, "new")
             self.staging_name = str(self.staging)
             # the replaced folder's permissions, applied at the commit (a read-only one must still be written
@@ -261,7 +383,7 @@ class ResultDir:
             probe.write_bytes(b"0" * 4096)
             probe.unlink()
             if self.path.exists():  # an immutable or foreign-owned folder cannot be swapped: find out now
-                moved = self.staging.with_name(self.staging.name.replace("-new-", "-probe-"))
+                moved = _sibling_name(self.path, "probe")
                 with _signals_blocked():
                     os.rename(self.path, moved)
                     os.rename(moved, self.path)
@@ -278,24 +400,80 @@ class ResultDir:
             raise UserError(f"the results need about {need_bytes / 2**20:.0f} MiB but only {free / 2**20:.0f} MiB are free "
                             f"at {str(parent)!r}; free some space, choose another --out, or use --max-frames")
 
+    def _unclaimed(self, why: str) -> UserError:
+        """Keep the finished staging folder as a visible sibling and say where it is (nothing is replaced)."""
+        assert self.staging is not None
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        for _ in range(100):
+            keep = self.path.with_name(f"{self.path.name}.unclaimed-{stamp}-{secrets.token_hex(2)}")
+            try:
+                os.rename(self.staging, keep)  # a new name: fails rather than replaces if taken
+                break
+            except OSError as e:
+                if e.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                    raise
+        else:
+            keep = self.staging
+        self.staging = None
+        return UserError(f"{why}; nothing was replaced, and this run's complete result is in {str(keep)!r}")
+
     def commit(self) -> None:
         assert self.staging is not None
-        backup = self.staging.with_name(self.staging.name.replace("-new-", "-old-"))
         if self.mode is not None:
             os.chmod(self.staging, self.mode)
+        if not self.had_previous:
+            with _signals_blocked():
+                try:  # atomic, and never over a folder that holds anything (another run's result, a user's files)
+                    os.rename(self.staging, self.path)
+                    self.committed = True
+                except OSError as e:
+                    if e.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
+                        raise
+            if not self.committed:
+                raise self._unclaimed(f"--out {str(self.out)!r} was created by another process while this run was "
+                                      "computing (another run's result, or a folder of yours)")
+            self.staging = None
+            return
+        # --overwrite: the folder must still be the result checked at the start, holding only its own files
+        try:
+            st = self.path.stat()
+            same = (st.st_dev, st.st_ino) == self.identity
+        except OSError:
+            same = False
+        if not same:
+            raise self._unclaimed(f"the result in --out {str(self.out)!r} was replaced or removed by another process "
+                                  "while this run was computing")
+        backup = _sibling_name(self.path, "old")
         with _signals_blocked():
-            if self.path.exists():
-                os.rename(self.path, backup)
-            os.rename(self.staging, self.path)
-            self.committed = True
+            os.rename(self.path, backup)  # no other process reaches it by its name now
+            try:
+                self._check_replaceable(backup)  # a file added during the run stays the user's
+            except UserError:
+                os.rename(backup, self.path)
+                raise self._unclaimed(f"files were added to --out {str(self.out)!r} during the run") from None
+            try:
+                os.rename(self.staging, self.path)
+                self.committed = True
+            except OSError as e:
+                if e.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
+                    raise
+        if not self.committed:
+            raise self._unclaimed(f"--out {str(self.out)!r} was created by another process during the swap; the "
+                                  f"previous result is in {str(backup)!r}")
         self.staging = None
-        if backup.exists():
-            _remove_tree(backup, "the previous results")
+        _remove_tree(backup, "the previous results")
 
     def abort(self) -> None:
         if self.staging is not None:
             staging, self.staging = self.staging, None
             _remove_tree(staging, "an unfinished result folder")
+        if not self.committed:
+            for p in self.created_parents:  # deepest first; only while empty (never anything of anyone's)
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
+            self.created_parents = []
 
     def state(self) -> str:
         if self.committed:
@@ -305,11 +483,23 @@ class ResultDir:
         return f"nothing was written to {str(self.out)!r}"
 
 
+def _sibling_name(path: Path, kind: str) -> Path:
+    """``.NAME.litevggt-KIND-HOST-PID-XXXXXXXX`` next to ``path`` (not created); without NAME when the name would
+    be too long for the file system (a legal long ``--out`` name must not fail on its staging folder's name)."""
+    tag = f"litevggt-{kind}-{_host_tag()}-{os.getpid()}-{secrets.token_hex(4)}"
+    name = f".{path.name}.{tag}"
+    try:
+        limit = os.pathconf(path.parent if path.parent.exists() else "/", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    return path.with_name(name if len(os.fsencode(name)) <= limit else f".{tag}")
+
+
 def _make_sibling(path: Path, kind: str) -> Path:
-    """A new empty folder ``.NAME.litevggt-KIND-XXXXXXXX`` next to ``path``, created with the umask's mode
+    """A new empty folder `_sibling_name` next to ``path``, created with the umask's mode
     (``tempfile.mkdtemp`` would make it 0700, narrowing the result folder's permissions)."""
     for _ in range(100):
-        cand = path.with_name(f".{path.name}.litevggt-{kind}-{secrets.token_hex(4)}")
+        cand = _sibling_name(path, kind)
         try:
             os.mkdir(cand, 0o777)
             return cand
