@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 
 
+import pytest
+
 from conftest import run_cli as run
 
 TINY = ["--config", "tiny", "--resolution", "140", "--quiet"]
@@ -202,3 +204,51 @@ def test_a_long_legal_out_name_works(scene_dir, tmp_path, capsys):
     code, _, err = run(["reconstruct", str(scene_dir), "--out", str(out), *TINY, "--max-frames", "1"], capsys)
     assert code == 0, err
     assert (out / "summary.json").exists() and _hidden(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------------------- two trainings
+TRAIN_TINY = str(Path(__file__).resolve().parents[1] / "configs" / "train-tiny.json")
+HOLD_TRAIN = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import litevggt.train.trainer as trainer
+    import litevggt.cli as cli
+    ready, go, where = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
+    original = getattr(trainer.Trainer, where)
+    def held(self, *a, **k):
+        ready.write_text("ready")
+        while not go.exists():
+            time.sleep(0.05)
+        return original(self, *a, **k)
+    setattr(trainer.Trainer, where, held)
+    sys.exit(cli.main(sys.argv[4:]))
+""")
+RUN_CLI = "import sys; from litevggt.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+@pytest.mark.parametrize("held_at, second, refused", [
+    ("_start_logs", [], "first"),  # both checked an empty --out; the second to lock it must re-check and refuse
+    ("run", ["--overwrite"], "second"),  # the first holds the lock: an --overwrite must not delete its files
+    ("run", ["--resume"], "second"),
+])
+def test_two_trainings_into_one_out(held_at, second, refused, tmp_path):
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    ready, go = tmp_path / "a.ready", tmp_path / "a.go"
+    argv = ["train", TRAIN_TINY, "--out", str(out), "--quiet", "--device", "cpu"]
+    a = subprocess.Popen([sys.executable, "-c", HOLD_TRAIN, str(ready), str(go), held_at, *argv], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not ready.exists():
+        assert a.poll() is None, a.communicate()[1]
+        assert time.time() - t0 < 240, "the first training never reached the hold"
+        time.sleep(0.1)
+    b = subprocess.run([sys.executable, "-c", RUN_CLI, *argv, *second], env=env, capture_output=True, text=True,
+                       timeout=600)
+    go.write_text("go")
+    _, err_a = a.communicate(timeout=600)
+    loser, err, winner = (a.returncode, err_a, b.returncode) if refused == "first" else (b.returncode, b.stderr, a.returncode)
+    assert winner == 0, (err_a, b.stderr)
+    assert loser != 0 and _one_error(err), err
+    lines = (out / "metrics.csv").read_text().splitlines()
+    assert len(lines) == 7 and [ln.split(",")[0] for ln in lines[1:]] == [str(i) for i in range(1, 7)]  # one run's rows

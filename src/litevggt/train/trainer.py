@@ -42,6 +42,7 @@ import csv
 import fnmatch
 import logging
 import math
+import os
 import re
 import shutil
 import time
@@ -247,6 +248,8 @@ class Trainer:
         self._stop_signal: Optional[int] = None
         self._autocast_dtype = _amp_dtype(config.amp, self.device)
         self._tb_wanted = tensorboard
+        self._overwrite = overwrite
+        self._lock: Optional[int] = None
 
         # 1. the output folder and, for a resume, everything the checkpoint holds: read and checked first
         resume_from, state = None, None
@@ -322,7 +325,7 @@ class Trainer:
         out = self.out
         if out.exists() and not out.is_dir():
             raise OutputExists(f"--out {str(out)!r} exists and is not a folder")
-        if out.is_dir() and any(out.iterdir()):
+        if out.is_dir() and any(p.name != LOCK_FILE for p in out.iterdir()):
             if not overwrite:
                 raise OutputExists(f"output folder {str(out)!r} is not empty; pass --resume to continue its training "
                                    "or --overwrite to replace it")
@@ -407,9 +410,22 @@ class Trainer:
 
     def _start_logs(self, resumed: bool) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = lock_output(self.out)  # before anything in OUT is removed or written
+        try:  # again under the lock: another run may have written OUT since the checks at the start
+            if not resumed:
+                self._check_fresh(self._overwrite)
+            elif latest_checkpoint(self.out) != self.checkpoint_path:
+                raise OutputExists(f"--out {str(self.out)!r} got a newer checkpoint from another run while this one "
+                                   "was starting; resume again to continue from it")
+        except (OutputExists, ResumeError):
+            if self._lock is not None:
+                os.close(self._lock)
+                self._lock = None
+            raise
         if not resumed:
             for p in list(self.out.iterdir()):  # --overwrite of an earlier training output (checked above)
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
+                if p.name != LOCK_FILE:
+                    shutil.rmtree(p) if p.is_dir() else p.unlink()
         clean_stale(self.out)
         write_json(self.out / CONFIG_FILE, {MARKER_KEY: STATE_VERSION, **self.resolved})
         cols = ["step", "lr", *self.loss_keys, *[f"grad_norm/{g}" for g, _, _ in self.clip], "images",
@@ -604,6 +620,9 @@ class Trainer:
             self.loader.close()
             if self.tb is not None:
                 self.tb.close()
+            if getattr(self, "_lock", None) is not None:
+                os.close(self._lock)  # releases the lock (the process's end would too, even on SIGKILL)
+                self._lock = None
         status = "complete" if self.step >= cfg.steps else ("interrupted" if self._stop_signal else "stopped")
         return TrainResult(status=status, step=self.step, steps=cfg.steps, checkpoint=self.checkpoint_path,
                            skipped=self.counters["skipped"], last=last, val=val, signum=self._stop_signal)
@@ -625,6 +644,35 @@ class Trainer:
         if self.on_val is not None:
             self.on_val({"step": step, **val})
         logger.info("validation at step %d: %s", step, ", ".join(f"{k} {v:.4g}" for k, v in val.items()))
+
+
+#: The lock a running ``litevggt train`` holds in its output folder (``flock``; released when the process ends).
+LOCK_FILE = ".litevggt-train.lock"
+
+
+def lock_output(out: Path) -> Optional[int]:
+    """An exclusive lock on ``out`` for this run: the open descriptor of ``out/LOCK_FILE`` under ``flock``, which
+    the kernel releases when the process ends, however it ends. None where ``fcntl`` is missing (Windows).
+
+    Raises:
+        OutputExists: another process holds it (another ``litevggt train`` writing into ``out``).
+    """
+    try:
+        import fcntl
+    except ImportError:
+        logger.debug("no fcntl on this platform: two runs into one --out are not detected")
+        return None
+    fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise OutputExists(f"another litevggt train (process {holder}) is writing into --out {str(out)!r}; wait for it "
+                           "to end or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return fd
 
 
 def _is_training_output(out: Path) -> bool:
