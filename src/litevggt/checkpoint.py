@@ -110,7 +110,7 @@ def download_from_hub(repo_id: str) -> Path:
         from huggingface_hub import hf_hub_download
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError(
-            f"loading {repo_id!r} from the Hugging Face Hub needs huggingface_hub: pip install 'litevggt[hub]'; "
+            f"loading {repo_id!r} from the Hugging Face Hub needs huggingface_hub (a core dependency of litevggt: pip install huggingface_hub); "
             f"or download the weights yourself (e.g. https://huggingface.co/{repo_id}/resolve/main/model.pt) "
             "and pass the file path") from e
     errors = []

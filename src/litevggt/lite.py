@@ -106,7 +106,7 @@ class VGGT(VGGTModel):
         Args:
             source: a ``.pt``/``.pth`` file (loaded with ``weights_only=True``), a ``.safetensors`` file,
                 a hub-style folder, a state dict, or a Hugging Face repo id such as ``facebook/VGGT-1B``
-                (needs ``pip install 'litevggt[hub]'`` and network access, or a populated HF cache).
+                (needs network access, or a populated Hugging Face cache).
             config: architecture (a VGGTConfig or a preset name); VGGT-1B by default.
             strict: refuse missing or unexpected keys (the default). With ``strict=False`` the
                 incompatible keys are logged by name, never ignored silently.
