@@ -33,9 +33,8 @@ def test_reconstruct_writes_all_outputs(scene_dir, tmp_path, capsys):
     assert png.dtype == np.uint16
     pts, cols = read_ply(out / "points.ply")
     assert pts.shape[1] == 3 and cols.shape == pts.shape and len(pts) > 0
-    plyfile = optional_import("plyfile", "plyfile cross-check of the PLY writer")
-    v = plyfile.PlyData.read(str(out / "points.ply"))["vertex"]
-    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), pts)
+    trimesh = optional_import("trimesh", "trimesh (MIT) cross-checks the PLY writer")
+    np.testing.assert_array_equal(np.asarray(trimesh.load(out / "points.ply").vertices, dtype=np.float32), pts)
     cams = read_cameras_json(out / "cameras.json")
     model = read_colmap_model(out / "sparse" / "0")
     np.testing.assert_allclose(model.extrinsics, cams["camera_from_world"][:, :3], atol=1e-9)

@@ -219,22 +219,48 @@ def test_ply_big_endian_read(tmp_path):
     assert c is None
 
 
-@pytest.mark.parametrize("corners", [3, 4])
-def test_ply_mesh_vertices_read_with_faces_after_them(tmp_path, corners):
-    import plyfile
+def _mesh_ply(v: np.ndarray, faces: list, first: str, order: str = "<") -> bytes:
+    """A binary PLY mesh written by hand: ``v`` (a structured array of scalar properties) and faces (index lists,
+    any lengths), the faces element first or last."""
+    kinds = {"f4": "float", "u1": "uchar"}
+    vh = [f"element vertex {len(v)}"] + [f"property {kinds[v.dtype[n].str[1:]]} {n}" for n in v.dtype.names]
+    fh = [f"element face {len(faces)}", "property list uchar int vertex_indices", "property uchar flags"]
+    fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
+    head = ["ply", f"format {fmt} 1.0", "comment a mesh", *(fh + vh if first == "faces" else vh + fh), "end_header"]
+    vb = v.astype(v.dtype.newbyteorder(order)).tobytes()
+    fb = b"".join(np.uint8(len(f)).tobytes() + np.asarray(f, dtype=order + "i4").tobytes() + b"\x07" for f in faces)
+    return ("\n".join(head) + "\n").encode() + (fb + vb if first == "faces" else vb + fb)
 
+
+@pytest.mark.parametrize("first", ["vertices", "faces"])
+@pytest.mark.parametrize("order", ["<", ">"])
+@pytest.mark.parametrize("corners", [(3, 3, 3), (3, 4, 3)])  # one length (one vectorised pass), mixed lengths
+def test_ply_mesh_vertices_read_with_faces_before_or_after_them(tmp_path, corners, first, order):
     rng = np.random.default_rng(3)
     v = np.zeros(6, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
                            ("blue", "u1"), ("alpha", "u1")])
-    v["x"], v["red"] = rng.normal(size=6), rng.integers(0, 256, 6)
-    faces = np.empty(2, dtype=[("vertex_indices", "O")])
-    faces["vertex_indices"] = [np.arange(corners, dtype=np.int32), np.arange(1, corners + 1, dtype=np.int32)]
-    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(
-        faces, "face", len_types={"vertex_indices": "u1"}, val_types={"vertex_indices": "i4"})]).write(
-        str(tmp_path / "mesh.ply"))
-    p, c = read_ply(tmp_path / "mesh.ply")  # triangles: the memory-mapped path; quads: the general one
+    v["x"], v["y"], v["red"] = rng.normal(size=6), rng.normal(size=6), rng.integers(0, 256, 6)
+    faces = [list(range(i, i + n)) for i, n in enumerate(corners)]
+    (tmp_path / "mesh.ply").write_bytes(_mesh_ply(v, faces, first, order))
+    p, c = read_ply(tmp_path / "mesh.ply")
     np.testing.assert_array_equal(p[:, 0], v["x"])
+    np.testing.assert_array_equal(p[:, 1], v["y"])
     np.testing.assert_array_equal(c[:, 0], v["red"])
+    face_bytes = sum(2 + 4 * len(f) for f in faces)
+    (tmp_path / "cut.ply").write_bytes(_mesh_ply(v, faces, first, order)[: -5 if first == "faces" else -(face_bytes + 5)])
+    with pytest.raises(ValueError, match=r"cut\.ply: malformed or truncated"):
+        read_ply(tmp_path / "cut.ply")
+
+
+def test_ply_ascii_with_faces_first(tmp_path):
+    text = ("ply\nformat ascii 1.0\nelement face 2\nproperty list uchar int vertex_indices\n"
+            "element vertex 3\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\n"
+            "property uchar green\nproperty uchar blue\nend_header\n3 0 1 2\n4 0 1 2 0\n"
+            "0.5 1 2 10 20 30\n-1 0 3.25 0 0 255\n7 8 9 1 2 3\n")
+    (tmp_path / "a.ply").write_text(text)
+    p, c = read_ply(tmp_path / "a.ply")
+    np.testing.assert_array_equal(p, np.array([[0.5, 1, 2], [-1, 0, 3.25], [7, 8, 9]], np.float32))
+    np.testing.assert_array_equal(c, np.array([[10, 20, 30], [0, 0, 255], [1, 2, 3]], np.uint8))
 
 
 def test_ply_read_errors_name_the_file(tmp_path):
@@ -251,20 +277,22 @@ def test_ply_read_errors_name_the_file(tmp_path):
         read_ply(tmp_path / "faces.ply")
 
 
-def test_ply_cross_check_with_plyfile(tmp_path):
-    plyfile = optional_import("plyfile", "optional cross-check")
+def test_ply_cross_check_with_trimesh_and_open3d(tmp_path):
+    """Two permissive (MIT) readers read our file as we wrote it."""
     rng = np.random.default_rng(2)
     pts = rng.normal(size=(33, 3)).astype(np.float32)
     rgb = rng.integers(0, 256, (33, 3), dtype=np.uint8)
     write_ply(tmp_path / "ours.ply", pts, rgb)
-    v = plyfile.PlyData.read(str(tmp_path / "ours.ply"))["vertex"]
-    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), pts)
-    np.testing.assert_array_equal(np.stack([v["red"], v["green"], v["blue"]], 1), rgb)
-    for text in (False, True):
-        name = tmp_path / f"theirs_{text}.ply"
-        plyfile.PlyData([plyfile.PlyElement.describe(v.data, "vertex")], text=text).write(str(name))
+    trimesh = optional_import("trimesh", "trimesh (MIT) cross-checks the PLY writer")
+    cloud = trimesh.load(tmp_path / "ours.ply")
+    np.testing.assert_array_equal(np.asarray(cloud.vertices, dtype=np.float32), pts)
+    np.testing.assert_array_equal(np.asarray(cloud.colors)[:, :3], rgb)
+    # and what trimesh writes (binary and ASCII) reads back through ours
+    for encoding in ("binary", "ascii"):
+        name = tmp_path / f"theirs_{encoding}.ply"
+        name.write_bytes(trimesh.PointCloud(pts, colors=rgb).export(file_type="ply", encoding=encoding))
         p, c = read_ply(name)
-        np.testing.assert_array_equal(p, pts)
+        np.testing.assert_allclose(p, pts, rtol=0, atol=1e-6 if encoding == "ascii" else 0)
         np.testing.assert_array_equal(c, rgb)
 
 
