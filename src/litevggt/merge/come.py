@@ -49,7 +49,8 @@ class CoMeConfig:
         group_size: consecutive patch tokens (raster order) per group.
         merge_fraction: the fraction of each frame's groups (lowest predicted confidence) merged into one token.
         attention_bias: add ``log(group_size)`` to the attention logits of merged keys.
-        frame_blocks, global_blocks: merge inside the frame / global blocks.
+        frame_blocks: merge inside the frame blocks.
+        global_blocks: merge inside the global blocks.
         mlp: merge inside the MLPs too (else only inside attention).
         hidden_dim: the predictor's width.
     """
