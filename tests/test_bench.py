@@ -135,3 +135,73 @@ def test_method_comparison_writes_one_table_with_every_method(tmp_path):
     assert all(m[0] in md for m in cm.METHODS.values()) and all(n in md for n in cm.NOT_YET)
     acc = rec["accuracy"]
     assert acc["vanilla_rows_agree"] and "absrel_frame" in acc["methods"]["litevggt"]
+
+
+def _bench_cli(argv, capsys):
+    from litevggt.cli import main
+
+    try:
+        code = main(["bench", *argv])
+    except SystemExit as e:  # bench's parser exits
+        code = e.code
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, what", [
+    (["--frames", "0"], "--frames"), (["--frames", "-3"], "--frames"), (["--repeats", "0"], "--repeats"),
+    (["--threads", "-1"], "--threads"), (["--warmup", "-1"], "--warmup"), (["--time-budget", "-2"], "--time-budget"),
+    (["--device", "banana"], "--device"), (["--device", "cuda:x"], "--device"),
+])
+def test_bench_flags_are_checked_before_anything_runs(argv, what, tmp_path, capsys, monkeypatch):
+    import litevggt.bench as bench
+
+    monkeypatch.setattr(bench, "run_bench", lambda *a, **k: pytest.fail("ran although a flag was bad"))
+    code, err = _bench_cli([*argv, "--out", str(tmp_path / "b.json")], capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and what in lines[0] and "Traceback" not in err, err
+
+
+def test_bench_refuses_what_this_machine_cannot_do(tmp_path, capsys, monkeypatch):
+    import torch
+
+    import litevggt.bench as bench
+
+    monkeypatch.setattr(bench, "run_bench", lambda *a, **k: pytest.fail("ran although the request cannot be met"))
+    if not torch.cuda.is_available():
+        code, err = _bench_cli(["--device", "cuda", "--out", str(tmp_path / "b.json")], capsys)
+        assert code == 2 and "no CUDA device" in err, err
+        code, err = _bench_cli(["--device", "cpu", "--dtype", "float16", "--out", str(tmp_path / "b.json")], capsys)
+        assert code == 2 and "float32 only" in err, err
+    code, err = _bench_cli(["--device", "cpu", "--out", "/proc/litevggt-no/b.json"], capsys)
+    assert code == 2 and "cannot write --out" in err, err
+
+
+def test_bench_never_replaces_a_file_without_overwrite(tmp_path, capsys, monkeypatch):
+    import litevggt.bench as bench
+
+    ran = []
+    monkeypatch.setattr(bench, "run_bench", lambda *a, **k: ran.append(k["out"]) or {"summary": {}})
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bench_tiny_cpu.json").write_text("an earlier result")
+    code, err = _bench_cli(["--preset", "tiny", "--device", "cpu"], capsys)  # the default --out exists
+    assert code == 2 and "--overwrite" in err and (tmp_path / "bench_tiny_cpu.json").read_text() == "an earlier result"
+    assert not ran
+    assert _bench_cli(["--preset", "tiny", "--device", "cpu", "--overwrite"], capsys)[0] == 0
+    assert ran == ["bench_tiny_cpu.json"]
+
+
+def test_api_devices_this_machine_lacks_are_named():
+    import torch
+
+    import litevggt
+
+    if torch.cuda.is_available():
+        pytest.skip(reason="this machine has CUDA: the refusal is for machines without it")
+    with pytest.raises(ValueError, match="torch sees no CUDA device"):
+        litevggt.load(None, config=litevggt.VGGTConfig.tiny(), device="cuda")
+    with pytest.raises(ValueError, match="autocast_for's device 'cuda': torch sees no CUDA device"):
+        litevggt.autocast_for("cuda")
+    with pytest.raises(ValueError, match="must be a torch device"):
+        litevggt.autocast_for("banana")
+    with litevggt.autocast_for("cpu"):
+        pass

@@ -8,6 +8,7 @@ installed). Entry points: ``scripts/bench.py`` and ``litevggt bench``.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import logging
@@ -500,28 +501,69 @@ def plot_results(record: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _at_least(low: float, kind: type = int) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} >= {low}; "
+                                             f"got {text!r}") from None
+        if not v >= low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}; got {text}")
+        return v
 
-    from .runtime import OneLineParser
+    return parse
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``litevggt bench``: every flag checked before anything runs (one line, exit 2); an existing result file is
+    never replaced without ``--overwrite``."""
+    from .runtime import OneLineParser, UsageError, pick_device
 
     ap = OneLineParser(prog="litevggt bench", description="Speed and memory of VGGT, VGGT*, naive merging, "
                                  "GA merging with and without the plan cache, and FP8, side by side.")
     ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
-    ap.add_argument("--frames", type=int, nargs="+")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--frames", type=_at_least(1), nargs="+", help="frame counts (each >= 1)")
+    ap.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                    help="float32, or an autocast dtype (CUDA only)")
+    ap.add_argument("--repeats", type=_at_least(1), default=3)
+    ap.add_argument("--warmup", type=_at_least(0), default=1)
     ap.add_argument("--fp8", default=None, help="add a LiteVGGT+FP8 variant with this backend (te|torch|emulate)")
     ap.add_argument("--variants", nargs="+", help="subset of vggt vggt_star naive ga_nocache lite (lite_fp8 with --fp8), "
                                                   "or block_sparse, come, lite_block_sparse, avggt, httm (on request only)")
     ap.add_argument("--no-memory", action="store_true")
-    ap.add_argument("--threads", type=int)
-    ap.add_argument("--time-budget", type=float, help="seconds after which no new frame count starts")
-    ap.add_argument("--out", default=None, help="JSON path (default benchmarks/bench_<preset>_<device>.json)")
+    ap.add_argument("--threads", type=_at_least(1))
+    ap.add_argument("--time-budget", type=_at_least(0.0, float), help="seconds after which no new frame count starts")
+    ap.add_argument("--out", default=None, help="JSON path (default bench_<preset>_<device>.json in the current folder)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a = ap.parse_args(argv)
+    try:
+        base, _, index = a.device.partition(":")
+        if base not in ("auto", "cpu", "cuda", "mps") or (index and (base != "cuda" or not index.isdigit())):
+            raise UsageError(f"--device must be auto, cpu, cuda, cuda:N or mps; got {a.device!r}")
+        device = pick_device(base)
+        if index:
+            if int(index) >= torch.cuda.device_count():
+                raise UsageError(f"--device {a.device}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+            device = torch.device(a.device)
+    except UsageError as e:
+        ap.error(str(e))
+    if a.dtype != "float32" and device.type != "cuda":
+        ap.error(f"--dtype {a.dtype} needs CUDA (autocast); on {device.type} the benchmark runs in float32 only")
+    out = Path(a.out or f"bench_{a.preset}_{device.type}.json")
+    if out.exists() and not a.overwrite:
+        ap.error(f"--out {str(out)!r} exists; pass --overwrite to replace it, or choose another --out")
+    if out.exists() and not out.is_file():
+        ap.error(f"--out {str(out)!r} is not a file")
+    try:  # writable? find out now, not after the run
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.with_name(f".{out.name}.probe-{os.getpid()}")
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        ap.error(f"cannot write --out {str(out)!r}: {e.strerror or e}")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    out = a.out or f"benchmarks/bench_{a.preset}_{torch.device(a.device).type}.json"
     variants = default_variants(a.fp8)
     if a.variants:
         every = available_variants(a.fp8)
@@ -529,8 +571,8 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             ap.error(f"unknown variants {sorted(unknown)}; choose from {[v.name for v in every]}")
         variants = [v for v in every if v.name in a.variants]
-    rec = run_bench(a.preset, a.frames, variants, a.device, a.dtype, a.warmup, a.repeats,
-                    memory=not a.no_memory, out=out, threads=a.threads, time_budget_s=a.time_budget)
+    rec = run_bench(a.preset, a.frames, variants, str(device), a.dtype, a.warmup, a.repeats,
+                    memory=not a.no_memory, out=str(out), threads=a.threads, time_budget_s=a.time_budget)
     print(json.dumps(rec["summary"], indent=1))
     print(f"wrote {out}")
     return 0

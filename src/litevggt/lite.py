@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import VGGTConfig
+from .validation import available_device
 from .engine.patch import (
     _LAYER_ATTR,
     _MERGE_ATTR,
@@ -329,7 +330,7 @@ def _share_tensors(dst: nn.Module, src: nn.Module) -> None:
 def _finish(model: nn.Module, device: str | torch.device | None, fp8: str | None) -> nn.Module:
     """Move to `device`, then FP8 when asked for explicitly."""
     if device is not None:
-        model = model.to(device)
+        model = model.to(available_device(device))
     fp8 = "off" if fp8 is None else fp8
     if fp8 != "off":
         from .quant import apply_fp8

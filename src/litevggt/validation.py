@@ -16,6 +16,23 @@ def require(cond: bool, msg: str) -> None:
         raise ValueError(msg)
 
 
+def available_device(device: Any, what: str = "device") -> torch.device:
+    """``device`` as a ``torch.device`` that this machine has (a ValueError naming it otherwise, instead of
+    torch's bare AssertionError at the first CUDA call)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"{what} must be a torch device (cpu, cuda, cuda:N, mps, ...); got {device!r} ({e})") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{what} {str(dev)!r}: torch sees no CUDA device (torch.cuda.is_available() is False)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{what} {str(dev)!r}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise ValueError(f"{what} {str(dev)!r}: MPS is not available (torch.backends.mps.is_available() is False)")
+    return dev
+
+
 def is_plain_int(x: Any) -> bool:
     """A Python int, not a bool (configuration values stay JSON-serialisable: no numpy integers)."""
     return isinstance(x, int) and not isinstance(x, bool)

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from ..config import VGGTConfig
 from ..heads import build_heads
-from ..validation import check_images, check_query_points
+from ..validation import available_device, check_images, check_query_points
 from .aggregator import Aggregator
 
 def autocast_for(device: torch.device | str, dtype: torch.dtype | None = None) -> contextlib.AbstractContextManager:
@@ -19,7 +19,7 @@ def autocast_for(device: torch.device | str, dtype: torch.dtype | None = None) -
     CUDA: bf16 autocast on compute capability >= 8 (Ampere and newer), fp16 below; other
     devices: no autocast (float32), unless `dtype` asks for one explicitly.
     """
-    device = torch.device(device)
+    device = available_device(device, "autocast_for's device")
     if device.type == "cuda":
         if dtype is None:
             major, _ = torch.cuda.get_device_capability(device)
