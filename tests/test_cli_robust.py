@@ -363,3 +363,20 @@ def test_pycolmap_reads_the_cli_model_with_the_photos_cameras(tmp_path, capsys):
         assert (cam.width, cam.height) == (150, 200)
         K = cams["intrinsics"][i]
         np.testing.assert_allclose(cam.params, [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5], atol=1e-9)
+
+
+def test_mixed_sizes_are_refused_without_a_padding_warning(tmp_path, capsys, caplog):
+    """Without --pad-mixed, crop mode refuses images of different sizes by name, and does not first log that it
+    pads them (it does not)."""
+    from PIL import Image
+
+    d = tmp_path / "mixed"
+    d.mkdir()
+    Image.fromarray(np.zeros((100, 140, 3), np.uint8)).save(d / "a.png")
+    Image.fromarray(np.zeros((140, 100, 3), np.uint8)).save(d / "b.png")
+    Image.fromarray(np.zeros((100, 140, 3), np.uint8)).save(d / "c.png")
+    code, _, err = run(["reconstruct", str(d), "--out", str(tmp_path / "o"), *TINY], capsys)
+    assert code == 2 and "3 images have 2 different sizes" in err and "2 of 98x140" in err and "--pad-mixed" in err, err
+    assert "padding each with white" not in caplog.text + err
+    code, _, err = run(["--quiet", "reconstruct", str(d), "--out", str(tmp_path / "o"), *TINY, "--pad-mixed"], capsys)
+    assert code == 0, err

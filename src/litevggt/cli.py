@@ -616,9 +616,16 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             t0 = time.perf_counter()
             paths = plan.paths if plan.video is None else \
                 extract_video_frames(plan.video, args.stride, args.max_frames, Path(tmp) / "video")
-            images, infos = load_and_preprocess_images(paths if par is None else paths[par.frames(len(paths))],
-                                                       mode=args.preprocess, target_size=args.resolution,
-                                                       return_info=True)
+            try:  # crop mode without --pad-mixed: refused by name, before padding (and its warning)
+                images, infos = load_and_preprocess_images(
+                    paths if par is None else paths[par.frames(len(paths))], mode=args.preprocess,
+                    target_size=args.resolution, return_info=True,
+                    mixed="pad" if args.pad_mixed or args.preprocess == "pad" or par is not None else "refuse")
+            except ValueError as e:
+                if "different sizes" not in str(e):
+                    raise
+                raise UserError(f"{e}; pass --pad-mixed to pad them to one size (white borders, as upstream) or use "
+                                "images from one camera") from None
             if par is not None:  # every rank read its frames: every rank's infos, for the checks and the export
                 infos = [i for part in par.checkpoint(infos) for i in part]
             distinct = sorted({tuple(i.content_hw) for i in infos})  # pad mode pads every image to a square

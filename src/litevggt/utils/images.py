@@ -443,11 +443,19 @@ def _process_one(img: np.ndarray, mode: str, target_size: int, patch_size: int) 
     return t, part
 
 
-def _assemble(items: List[Tuple[torch.Tensor, dict]], mode: str) -> Tuple[torch.Tensor, List[PreprocessInfo]]:
-    """Stack per-image ``[3, h, w]`` tensors, padding mixed sizes with white (centred) to the max H, W."""
+_MIXED = ("pad", "refuse")
+
+
+def _assemble(items: List[Tuple[torch.Tensor, dict]], mode: str, mixed: str = "pad") -> Tuple[torch.Tensor, List[PreprocessInfo]]:
+    """Stack per-image ``[3, h, w]`` tensors, padding mixed sizes with white (centred) to the max H, W (or refusing
+    them, ``mixed="refuse"``)."""
     shapes = sorted({tuple(t.shape[1:]) for t, _ in items})
     max_h = max(t.shape[1] for t, _ in items)
     max_w = max(t.shape[2] for t, _ in items)
+    if len(shapes) > 1 and mixed == "refuse":
+        counts = {hw: sum(tuple(t.shape[1:]) == hw for t, _ in items) for hw in shapes}
+        raise ValueError(f"the {len(items)} images have {len(shapes)} different sizes after {mode} preprocessing ("
+                         + ", ".join(f"{n} of {h}x{w}" for (h, w), n in list(counts.items())[:4]) + ")")
     if len(shapes) > 1:
         logger.warning(
             "preprocess_images: images have different sizes after %s %s; padding each with white to %dx%d (HxW)",
@@ -546,6 +554,7 @@ def load_and_preprocess_images(
     *,
     return_info: bool = False,
     num_workers: Optional[int] = None,
+    mixed: str = "pad",
 ) -> Preprocessed:
     """Upstream's ``load_and_preprocess_images``: `load_image` on each path, then
     `preprocess_images` (SPEC 9.1); equal to upstream's tensor (``torch.equal``) but for EXIF
@@ -557,6 +566,8 @@ def load_and_preprocess_images(
         target_size: output width (crop) or side (pad); a multiple of ``patch_size``.
         patch_size: the model's patch size.
         return_info: also return one `PreprocessInfo` per image.
+        mixed: images whose processed sizes differ: ``"pad"`` (upstream: white padding to the largest, a
+            logged warning) or ``"refuse"`` (a ValueError naming the sizes, and no warning).
         num_workers: decoding threads (default ``min(DEFAULT_WORKERS, os.cpu_count())``; 1 decodes in the
             calling thread). The result does not depend on it; each thread holds one full-resolution image
             at a time.
@@ -570,6 +581,8 @@ def load_and_preprocess_images(
         num_workers = min(DEFAULT_WORKERS, os.cpu_count() or 1)
     if not isinstance(num_workers, int) or isinstance(num_workers, bool) or num_workers < 1:
         raise ValueError(f"num_workers must be a positive int or None; got {num_workers!r}")
+    if mixed not in _MIXED:
+        raise ValueError(f"mixed must be one of {_MIXED}; got {mixed!r}")
 
     def one(path: PathLike) -> Tuple[torch.Tensor, dict]:  # decoded and resized at once: one full image held
         return _process_one(load_image(path), mode, target_size, patch_size)
@@ -580,5 +593,5 @@ def load_and_preprocess_images(
     else:
         with ThreadPoolExecutor(workers, thread_name_prefix="litevggt-load") as pool:
             items = list(pool.map(one, paths))  # in order; the first failing path's error is raised
-    out, infos = _assemble(items, mode)
+    out, infos = _assemble(items, mode, mixed)
     return (out, infos) if return_info else out
