@@ -9,6 +9,7 @@ from the side. Needs matplotlib (pip install 'litevggt[plot]').
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,10 @@ def main() -> None:
     ap.add_argument("--max-points", type=int, default=60000)
     ap.add_argument("--title", default=None)
     a = ap.parse_args()
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        sys.exit("render_pointcloud.py needs matplotlib: pip install 'litevggt[plot]'")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

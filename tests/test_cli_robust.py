@@ -380,3 +380,52 @@ def test_mixed_sizes_are_refused_without_a_padding_warning(tmp_path, capsys, cap
     assert "padding each with white" not in caplog.text + err
     code, _, err = run(["--quiet", "reconstruct", str(d), "--out", str(tmp_path / "o"), *TINY, "--pad-mixed"], capsys)
     assert code == 0, err
+
+
+def test_newcomers_api_mistakes_are_named(tmp_path, capsys):
+    import litevggt
+
+    model = litevggt.LiteVGGT(litevggt.VGGTConfig.tiny())
+    with pytest.raises(TypeError, match="merge must be a litevggt.MergeConfig.*str 'ga'"):
+        litevggt.set_merge_config(model, "ga")
+    with pytest.raises(TypeError, match="strict must be True or False; got str 'no'"):
+        litevggt.load(None, config=litevggt.VGGTConfig.tiny(), strict="no")
+
+
+def test_upper_case_safetensors_suffix_is_read_as_safetensors(tmp_path, capsys):
+    from litevggt.checkpoint import read_checkpoint
+
+    p = tmp_path / "M.SAFETENSORS"
+    p.write_bytes((Path(__file__).parent / "data" / "tiny_state_dict.safetensors").read_bytes())
+    assert len(read_checkpoint(p)) > 100  # torch.load would fail on a safetensors file
+
+
+def test_view_names_a_corrupt_cameras_json(tmp_path, capsys, scene_dir):
+    from litevggt.viewer import NotAResult, load_result
+
+    out = tmp_path / "rec"
+    assert run(["--quiet", "reconstruct", str(scene_dir), "--out", str(out), *TINY, "--max-frames", "1"], capsys)[0] == 0
+    (out / "cameras.json").write_text('{"frames": [')
+    with pytest.raises(NotAResult, match=r"cameras\.json is not valid JSON"):
+        load_result(out)
+
+
+def test_a_truncated_video_says_how_many_frames_it_lost(tmp_path, capsys, caplog):
+    video = tmp_path / "cut.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (140, 112))
+    if not w.isOpened():
+        pytest.skip(reason="this OpenCV build cannot write MJPG video (needed to make the test clip)")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w.write(rng.integers(0, 255, (112, 140, 3), dtype=np.uint8))
+    w.release()
+    data = video.read_bytes()
+    video.write_bytes(data[: int(len(data) * 0.6)])  # the header still says 20 frames
+    cap = cv2.VideoCapture(str(video))
+    declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    if declared != 20:
+        pytest.skip(reason=f"this OpenCV build reports {declared} frames for the cut clip (the check needs the header's 20)")
+    code, _, err = run(["reconstruct", str(video), "--out", str(tmp_path / "o"), *TINY], capsys)
+    assert code == 0, err
+    assert "of its 20 frames could be read" in caplog.text + err

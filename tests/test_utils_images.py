@@ -1,6 +1,7 @@
 """Image loading, listing and preprocessing; every fixture is written into tmp_path by the test."""
 
 import logging
+import os
 
 import cv2
 import numpy as np
@@ -345,3 +346,56 @@ def test_list_errors(tmp_path):
     single = tmp_path / "one.png"
     single.write_bytes(b"x")
     assert list_images(single) == [single]
+
+
+# ------------------------------------------------------------------------------------------------
+# what a newcomer meets (issue 32)
+# ------------------------------------------------------------------------------------------------
+def test_list_file_with_a_utf8_bom(tmp_path):
+    _touch_images(tmp_path, ["a.png", "b.png"])
+    lst = tmp_path / "list.txt"
+    lst.write_bytes("\ufeffa.png\nb.png\n".encode("utf-8"))  # as Notepad saves it
+    assert list_images(lst) == [tmp_path / "a.png", tmp_path / "b.png"]
+
+
+def test_a_file_listed_twice_is_named(tmp_path, caplog):
+    _touch_images(tmp_path, ["a.png", "b.png"])
+    lst = tmp_path / "list.txt"
+    lst.write_text("a.png\nb.png\n./a.png\n")
+    with caplog.at_level(logging.WARNING, logger=LOGGER):
+        out = list_images(lst)
+    assert len(out) == 3 and "listed more than once" in caplog.text and "a.png (2 times)" in caplog.text
+
+
+def test_brackets_of_an_existing_folder_are_literal(tmp_path, caplog):
+    _touch_images(tmp_path / "set [1]", ["x.jpg"])
+    _touch_images(tmp_path / "set 1", ["y.jpg"])
+    with caplog.at_level(logging.WARNING, logger=LOGGER):
+        out = list_images(str(tmp_path / "set [1]" / "*.jpg"))
+    assert out == [tmp_path / "set [1]" / "x.jpg"]
+    assert "brackets are read literally" in caplog.text and "y.jpg" in caplog.text
+    assert list_images(str(tmp_path / "set [12]" / "*.jpg")) == [tmp_path / "set 1" / "y.jpg"]  # a real pattern
+
+
+def test_fifos_and_device_links_are_named_not_read(tmp_path, caplog):
+    _touch_images(tmp_path, ["a.png"])
+    os.mkfifo(tmp_path / "pipe.png")
+    (tmp_path / "zero.png").symlink_to("/dev/zero")
+    with caplog.at_level(logging.WARNING, logger=LOGGER):
+        assert list_images(tmp_path) == [tmp_path / "a.png"]
+    assert "not a regular file" in caplog.text and "pipe.png" in caplog.text and "zero.png" in caplog.text
+
+
+def test_a_huge_image_names_the_pixel_limit(tmp_path):
+    """A valid PNG header of 40000 x 40000: Pillow's decompression-bomb limit, named (not 'corrupt')."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 40000, 40000, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(b"\0" * 100)) + chunk(b"IEND", b"")
+    (tmp_path / "huge.png").write_bytes(png)
+    with pytest.raises(ValueError, match=r"huge\.png.*decompression-bomb limit.*MAX_IMAGE_PIXELS"):
+        load_image(tmp_path / "huge.png")

@@ -139,7 +139,7 @@ def read_checkpoint(source: str | os.PathLike | Mapping[str, Any], map_location:
     path = download_from_hub(where) if isinstance(where, str) else where
     if path.is_dir():  # a hub-style snapshot folder
         path = next(path / n for n in HUB_FILENAMES if (path / n).exists())
-    if path.suffix == ".safetensors":
+    if path.suffix.lower() == ".safetensors":  # M.SAFETENSORS too: never handed to torch.load
         from safetensors.torch import load_file
         try:
             return dict(load_file(str(path), device=str(map_location)))

@@ -141,6 +141,8 @@ def extract_video_frames(video: Path, stride: int, max_frames: int | None, work:
     if not cap.isOpened():
         raise UserError(f"cannot open video {str(video)!r} with OpenCV")
     out, i = [], 0
+    total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))  # what the container says (0 when unknown)
+    complete = True
     work.mkdir(parents=True, exist_ok=True)
     try:
         while True:
@@ -154,12 +156,16 @@ def extract_video_frames(video: Path, stride: int, max_frames: int | None, work:
                 out.append(p)
                 if max_frames is not None and len(out) >= max_frames:
                     logger.warning("--max-frames %d reached; the rest of the video is not used", max_frames)
+                    complete = False
                     break
             i += 1
     finally:
         cap.release()
     if not out:
         raise UserError(f"video {str(video)!r} has no readable frames")
+    if complete and 0 < i < total:
+        logger.warning("video %s: only %d of its %d frames could be read (truncated or damaged?); using the %d "
+                       "sampled from those", video.name, i, total, len(out))
     logger.info("sampled %d frames from %s (every %d)", len(out), video.name, stride)
     return out
 

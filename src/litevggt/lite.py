@@ -240,6 +240,8 @@ def load(
 
     if merge is not None and not isinstance(merge, MergeConfig):
         raise TypeError(f"merge must be a MergeConfig or None; got {type(merge).__name__}")
+    if not isinstance(strict, bool):  # "no" is truthy: not taken for True
+        raise TypeError(f"strict must be True or False; got {type(strict).__name__} {strict!r}")
     from .weights import is_shipped, shipped_config
 
     arch: VGGTConfig | None = VGGTConfig.preset(config) if isinstance(config, str) else config

@@ -232,7 +232,15 @@ def merging_disabled(model: nn.Module) -> Iterator[nn.Module]:
 
 
 def set_merge_config(model: nn.Module, merge: MergeConfig) -> None:
-    """Change the merge configuration of a patched model."""
+    """Change the merge configuration of a patched model.
+
+    Raises:
+        TypeError: ``merge`` is not a MergeConfig (a method name is not one: ``MergeConfig(method="ga")``).
+        ValueError: the model is not patched.
+    """
+    if not isinstance(merge, MergeConfig):
+        raise TypeError(f"merge must be a litevggt.MergeConfig (e.g. MergeConfig(), MergeConfig.none()); got "
+                        f"{type(merge).__name__} {merge!r}")
     aggs = [m for m in model.modules() if _MERGE_ATTR in m.__dict__]
     if not aggs:
         raise ValueError("model is not patched; call litevggt.patch(model, merge) first")

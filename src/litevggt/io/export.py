@@ -223,8 +223,11 @@ def read_cameras_json(path: PathLike) -> Dict[str, Any]:
         when none were written),
         "meta": dict (top-level keys other than ``convention`` and ``frames``)}`` (float64 arrays).
     """
-    with open(path, encoding="utf-8") as f:
-        doc = json.load(f)
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:  # not JSON (truncated, corrupt)
+        raise ValueError(f"{path} is not valid JSON ({e}); it is not a cameras file written by write_cameras_json") from None
     try:
         frames = doc["frames"]
         return {

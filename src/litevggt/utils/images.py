@@ -236,6 +236,12 @@ def list_images(source: PathLike) -> List[Path]:
         if broken:  # dangling links and symlink loops: not silently ignored
             logger.warning("list_images(%r): skipped %d link(s) that lead to no file (dangling or a symlink loop): %s",
                            text, len(broken), ", ".join(p.name for p in broken[:10]))
+        special = sorted((p for p in children if p.exists() and not p.is_file() and not p.is_dir()),
+                         key=lambda p: natural_key(p.name))
+        if special:  # FIFOs, sockets, devices (or links to them): named, never read
+            logger.warning("list_images(%r): skipped %d entr%s that %s not a regular file (a FIFO, socket or device, or "
+                           "a link to one): %s", text, len(special), "y" if len(special) == 1 else "ies",
+                           "is" if len(special) == 1 else "are", ", ".join(p.name for p in special[:10]))
         images = sorted((p for p in entries if is_image_file(p)), key=lambda p: natural_key(p.name))
         _warn_skipped(text, sorted((p for p in entries if not is_image_file(p)), key=lambda p: natural_key(p.name)))
         if not images:
@@ -248,7 +254,7 @@ def list_images(source: PathLike) -> List[Path]:
         if is_image_file(path):
             return [path]
         try:
-            lines = path.read_text(encoding="utf-8").splitlines()
+            lines = path.read_text(encoding="utf-8-sig").splitlines()  # a BOM (Windows editors) is not a path
         except UnicodeDecodeError:
             raise ValueError(
                 f"source {text!r} is neither a folder, an image nor a UTF-8 text file listing image paths"
@@ -268,10 +274,27 @@ def list_images(source: PathLike) -> List[Path]:
         if missing:
             shown = ", ".join(missing[:5]) + (f", ... ({len(missing)} in all)" if len(missing) > 5 else "")
             raise ValueError(f"source {text!r} lists {len(missing)} missing file(s): {shown}")
+        seen: dict = {}
+        for p in images:
+            seen[p.resolve()] = seen.get(p.resolve(), 0) + 1
+        twice = [f"{p} ({n} times)" for p, n in seen.items() if n > 1]
+        if twice:  # kept (the order is the user's), but said
+            logger.warning("list_images(%r): %d file(s) listed more than once, each used as often as listed: %s",
+                           text, len(twice), ", ".join(twice[:5]))
         return images
 
     if any(ch in text for ch in "*?["):
-        matches = [Path(p) for p in glob.glob(os.path.expanduser(text), recursive=True) if os.path.isfile(p)]
+        pattern = os.path.expanduser(text)
+        folder, base = os.path.split(pattern)
+        if folder and glob.has_magic(folder) and os.path.isdir(folder):  # "set [1]/*.jpg" with a folder "set [1]"
+            literal = os.path.join(glob.escape(folder), base)
+            other = sorted(set(glob.glob(pattern, recursive=True)) - set(glob.glob(literal, recursive=True)))
+            if other:
+                logger.warning("list_images(%r): the folder %r exists, so its brackets are read literally; the pattern "
+                               "would also match %s (escape them as glob.escape does to choose)", text, folder,
+                               ", ".join(other[:3]))
+            pattern = literal
+        matches = [Path(p) for p in glob.glob(pattern, recursive=True) if os.path.isfile(p)]
         images = sorted((p for p in matches if is_image_file(p)), key=lambda p: natural_key(str(p)))
         _warn_skipped(text, sorted((p for p in matches if not is_image_file(p)), key=lambda p: natural_key(str(p))))
         if not images:
