@@ -169,3 +169,15 @@ def test_the_plan_pipeline_does_not_know_the_plug_in_methods():
     assert "litevggt.merge.official" not in graph["litevggt.merge.plan"]
     users = sorted(m for m, deps in graph.items() if "litevggt.merge.official" in deps)
     assert users == ["litevggt.merge.methods"], users
+
+
+def test_dir_shows_the_public_names_only():
+    import importlib.metadata
+
+    import litevggt
+
+    names = dir(litevggt)
+    assert not {"Any", "TYPE_CHECKING", "annotations", "importlib"} & set(names)
+    for n in names:
+        assert getattr(litevggt, n) is not None, n
+    assert importlib.metadata.version("litevggt") == litevggt.__version__  # written once, read by the build

@@ -8,8 +8,8 @@ does attribute access to the subpackages (``litevggt.merge.METHODS``).
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+import importlib as _importlib
+from typing import TYPE_CHECKING, Any as _Any
 
 __version__ = "0.1.0"
 
@@ -55,18 +55,22 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs
     from .quant import apply_fp8, available_backends, remove_fp8
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> _Any:
     if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+        value = getattr(_importlib.import_module(_EXPORTS[name], __name__), name)
         globals()[name] = value  # later lookups skip this function
         return value
     try:  # a subpackage or module: litevggt.merge, litevggt.io, ...
-        return importlib.import_module(f".{name}", __name__)
+        return _importlib.import_module(f".{name}", __name__)
     except ModuleNotFoundError as e:
         if e.name != f"{__name__}.{name}":
             raise
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+_SUBPACKAGES = ("checkpoint", "config", "engine", "eval", "io", "merge", "models", "quant", "train", "utils")
+
+
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+    """The public names and subpackages (not this module's own helpers or typing imports)."""
+    return sorted(set(__all__) | set(_SUBPACKAGES))
