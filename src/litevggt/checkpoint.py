@@ -11,6 +11,7 @@ wrong checkpoint never leaves a half-loaded model behind.
 from __future__ import annotations
 
 import logging
+import json
 import os
 import re
 import warnings
@@ -122,6 +123,64 @@ def download_from_hub(repo_id: str) -> Path:
     raise CheckpointError(
         f"could not get {repo_id!r} from the Hugging Face Hub ({'; '.join(errors)}). Offline? Download "
         f"https://huggingface.co/{repo_id}/resolve/main/model.pt on a machine with internet and pass its path")
+
+
+#: The file a hub-style folder describes its architecture in (``save_pretrained`` writes it, as upstream's
+#: ``PyTorchModelHubMixin`` does: upstream's constructor arguments, plus litevggt's full architecture).
+CONFIG_JSON = "config.json"
+#: upstream ``VGGT.__init__`` arguments -> VGGTConfig fields (what upstream's config.json holds)
+UPSTREAM_ARGS = ("img_size", "patch_size", "embed_dim", "enable_camera", "enable_point", "enable_depth", "enable_track")
+
+
+def config_from_json(path: Path) -> Any:
+    """The VGGTConfig a ``config.json`` (ours: ``litevggt_config``; upstream's: its constructor arguments) or a
+    shipped-style ``NAME.json`` (``{"config": {...}}``) describes; None for a JSON file that names none of these
+    (another tool's file: the architecture is then the caller's default)."""
+    from .config import VGGTConfig
+
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"cannot read the architecture file {str(path)!r}: {e}") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{str(path)!r} is not an architecture file (a JSON object)")
+    try:
+        if isinstance(doc.get("litevggt_config"), dict):
+            return VGGTConfig.from_dict(doc["litevggt_config"])
+        if isinstance(doc.get("config"), dict):
+            return VGGTConfig.from_dict(doc["config"])
+        args = {k: doc[k] for k in UPSTREAM_ARGS if k in doc}
+        if not args:
+            logger.info("%s names no architecture (neither litevggt's nor upstream's arguments): not used", path)
+            return None
+        if args.get("embed_dim", 1024) != 1024:
+            raise ValueError(f"embed_dim {args['embed_dim']} (upstream's VGGT builds embed_dim 1024 only)")
+        return VGGTConfig(**args)
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{str(path)!r} does not describe a VGGT architecture: {e}") from None
+
+
+def config_beside(source: Any) -> Path | None:
+    """The architecture file that comes with a checkpoint, or None: ``config.json`` in a hub-style folder, in a hub
+    repo (fetched; None when the repo has none) or beside a ``model.*`` file; ``NAME.json`` beside ``NAME.*``."""
+    if isinstance(source, Mapping) or not isinstance(source, (str, os.PathLike)):
+        return None
+    where = resolve_source(source)
+    if isinstance(where, str):  # a hub repo id
+        try:
+            from huggingface_hub import hf_hub_download
+
+            return Path(hf_hub_download(where, CONFIG_JSON))
+        except Exception:  # no config.json in the repo (facebook/VGGT-1B has one; other repos may not)
+            return None
+    if where.is_dir():
+        return where / CONFIG_JSON if (where / CONFIG_JSON).is_file() else None
+    own = where.with_suffix(".json")
+    if own.is_file():
+        return own
+    if where.stem == "model" and (where.parent / CONFIG_JSON).is_file():
+        return where.parent / CONFIG_JSON
+    return None
 
 
 def read_checkpoint(source: str | os.PathLike | Mapping[str, Any], map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -827,6 +827,17 @@ def resolve_model(args: argparse.Namespace):
             raise UserError(str(e)) from e
     if is_shipped(ckpt) and args.config is None:
         return ckpt, shipped_config(ckpt)
+    if ckpt is not None and args.config is None:  # the checkpoint's own config.json (or NAME.json), when it has one
+        from .checkpoint import config_beside, config_from_json
+
+        try:
+            beside = config_beside(ckpt)
+            cfg = config_from_json(beside) if beside is not None else None
+        except CheckpointError as e:
+            raise UserError(str(e)) from e
+        if cfg is not None:
+            logger.info("architecture from %s", beside)
+            return ckpt, cfg
     return ckpt, load_config(args.config, ckpt is not None)
 
 

@@ -12,7 +12,9 @@
 
 from __future__ import annotations
 
+import logging
 import os
+from pathlib import Path
 from typing import Any, Mapping
 
 import torch
@@ -38,6 +40,8 @@ from .merge import MergeConfig
 from .merge.plan import ForwardStats
 from .models.aggregator import Aggregator
 from .models.vggt import VGGTModel
+
+logger = logging.getLogger(__name__)
 
 
 class VGGT(VGGTModel):
@@ -91,6 +95,45 @@ class VGGT(VGGTModel):
         self.aggregator.runner = runner_factory(None, getattr(self.aggregator, "attention", None))
         return self
 
+    # ------------------------------------------------------------------ hub-style folders
+    def save_pretrained(self, folder: str | os.PathLike) -> Path:
+        """Write ``folder/model.safetensors`` and ``folder/config.json`` (upstream's ``PyTorchModelHubMixin``
+        layout: upstream's constructor arguments, plus ``litevggt_config``, the whole architecture), each file
+        atomically. ``load(folder)`` / ``from_pretrained(folder)`` read the architecture back from it, so a
+        non-1B model loads without ``config=``. Returns the folder.
+        """
+        from .checkpoint import CONFIG_JSON, UPSTREAM_ARGS, save_checkpoint
+        from .io import atomic_write_json
+        from . import __version__
+
+        folder = Path(folder)
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"folder {str(folder)!r} exists and is not a folder")
+        folder.mkdir(parents=True, exist_ok=True)
+        cfg = self.config
+        save_checkpoint(self, folder / "model.safetensors")
+        doc: dict[str, Any] = {k: getattr(cfg, k) for k in UPSTREAM_ARGS}
+        doc.update(litevggt_config=cfg.to_dict(), litevggt_version=__version__)
+        atomic_write_json(folder / CONFIG_JSON, doc)
+        return folder
+
+    def push_to_hub(self, repo_id: str, *, private: bool | None = None, commit_message: str = "litevggt model",
+                    token: str | None = None) -> str:
+        """``save_pretrained`` into a temporary folder and upload it to the Hugging Face repo ``repo_id`` (created
+        when missing). Returns the commit's URL."""
+        import tempfile
+
+        from huggingface_hub import HfApi
+
+        if not isinstance(repo_id, str) or repo_id.count("/") != 1:
+            raise ValueError(f"repo_id must be 'owner/name'; got {repo_id!r}")
+        api = HfApi(token=token)
+        api.create_repo(repo_id, private=private, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="litevggt-push-") as tmp:
+            self.save_pretrained(tmp)
+            info = api.upload_folder(repo_id=repo_id, folder_path=tmp, commit_message=commit_message)
+        return str(getattr(info, "commit_url", info))
+
     # ------------------------------------------------------------------ loading
     @classmethod
     def from_pretrained(
@@ -108,7 +151,8 @@ class VGGT(VGGTModel):
             source: a ``.pt``/``.pth`` file (loaded with ``weights_only=True``), a ``.safetensors`` file,
                 a hub-style folder, a state dict, or a Hugging Face repo id such as ``facebook/VGGT-1B``
                 (needs network access, or a populated Hugging Face cache).
-            config: architecture (a VGGTConfig or a preset name); VGGT-1B by default.
+            config: architecture (a VGGTConfig or a preset name); by default the ``config.json`` of a
+                hub-style folder or repo (or ``NAME.json`` beside ``NAME.safetensors``), else VGGT-1B.
             strict: refuse missing or unexpected keys (the default). With ``strict=False`` the
                 incompatible keys are logged by name, never ignored silently.
             device: move the model there after loading.
@@ -247,6 +291,13 @@ def load(
     arch: VGGTConfig | None = VGGTConfig.preset(config) if isinstance(config, str) else config
     if arch is None and is_shipped(source):  # "micro", "micro-lite": their own architecture
         arch = shipped_config(source)
+    if arch is None and source is not None and not isinstance(source, (nn.Module, Mapping)):
+        from .checkpoint import config_beside, config_from_json
+
+        beside = config_beside(source)  # a hub-style config.json, or NAME.json beside NAME.safetensors
+        arch = config_from_json(beside) if beside is not None else None
+        if arch is not None:
+            logger.info("architecture from %s", beside)
     cls = VGGT if merge is None else LiteVGGT
     kwargs = {} if merge is None else {"merge": merge}
     if seed is not None and source is not None:
