@@ -23,8 +23,9 @@ vanilla VGGT: time, tokens entering global attention, and output deviation.
 This notebook runs anywhere with the **micro model shipped with the package** (a 4M-parameter VGGT
 trained on the synthetic generator's rooms at 112 px: its geometry is real, and the ground truth of
 the rendered room is exact, so every number below is an error against the truth). With the real
-checkpoint, set `CKPT = "facebook/VGGT-1B"` (needs `pip install 'litevggt[hub]'` and internet) or a
-path to `model.pt`.""",
+checkpoint, set `CKPT = "facebook/VGGT-1B"` (downloaded with `huggingface_hub`, a core dependency; needs internet)
+or a path to `model.pt`. The notebook needs `pip install 'litevggt[notebooks]'`; the last section uses the
+optional `[ba]`, `[glb]` and `[viewer]` extras where they are installed and says so where they are not.""",
     """import time
 import numpy as np
 import torch
@@ -50,13 +51,17 @@ for ax, i in zip(axes, range(0, S, max(1, S // 4))):
 print(lite.merge_config)
 
 def timed(model):
-    model(images)  # warm-up
     t0 = time.perf_counter(); out = model(images); return out, time.perf_counter() - t0
 
-ref, t_ref = timed(vggt)
-out, t_lite = timed(lite)
+timed(vggt), timed(lite)  # warm-up
+times = {"vanilla": [], "lite": []}
+for _ in range(5):  # interleaved repeats: one slow moment of a shared machine does not decide the ratio
+    ref, t = timed(vggt); times["vanilla"].append(t)
+    out, t = timed(lite); times["lite"].append(t)
+t_ref, t_lite = np.median(times["vanilla"]), np.median(times["lite"])
 stats = lite.last_merge_stats
-print(f"vanilla {t_ref:.3f}s  lite {t_lite:.3f}s  speedup {t_ref / t_lite:.2f}x")
+print(f"median of 5 interleaved runs: vanilla {t_ref:.3f}s  lite {t_lite:.3f}s  speedup {t_ref / t_lite:.2f}x "
+      f"(each run's ratio: {', '.join(f'{a / b:.2f}' for a, b in zip(times['vanilla'], times['lite']))})")
 print(f"tokens entering global attention: {stats.tokens_per_layer[0]} of {stats.total_tokens} "
       f"({100 * stats.kept_fraction(0):.0f}%), plans built at layers {stats.plan_layers}")""",
     """md:## Against the exact ground truth""",
@@ -95,28 +100,43 @@ print("merging_disabled equals vanilla:", same, "| after unpatch:", torch.equal(
 `litevggt reconstruct` writes the result set (COLMAP model, `points.ply`, depth maps); `--ba` refines
 the cameras with tracks and pycolmap, `--glb` adds `scene.glb` (points and camera frustums, y up),
 and `litevggt view DIR` serves the folder in the browser (confidence slider, frustums with their
-images, frame selector). Needs `pip install 'litevggt[ba,glb,viewer]'`. From a terminal:
-`litevggt reconstruct frames/ --out rec --ba --glb && litevggt view rec`.""",
+images, frame selector). Each needs its extra (`pip install 'litevggt[ba,glb,viewer]'`); the cells below
+use the ones installed here. From a terminal: `litevggt reconstruct frames/ --out rec --ba --glb && litevggt view rec`.""",
     """import json, tempfile
+from importlib.util import find_spec
 from pathlib import Path
 from litevggt.cli import main as litevggt_cli
 from litevggt.data.synthetic import write_image_folder
 
+have = {"ba": find_spec("pycolmap") is not None, "glb": find_spec("trimesh") is not None,
+        "viewer": find_spec("viser") is not None}
+print("extras installed:", {k: v for k, v in have.items()}, "(pip install 'litevggt[ba,glb,viewer]' for the rest)")
 work = Path(tempfile.mkdtemp())
 write_image_folder(scene, work / "frames")
+flags = ["--ba"] * have["ba"] + ["--glb"] * have["glb"]
 code = litevggt_cli(["--quiet", "reconstruct", str(work / "frames" / "frame_*.png"), "--out", str(work / "rec"),
-                     "--ckpt", CKPT, "--ba", "--glb"])
+                     "--ckpt", CKPT, *flags])
+if code != 0:
+    raise RuntimeError(f"litevggt reconstruct exited with {code} (its error is printed above)")
 summary = json.loads((work / "rec" / "summary.json").read_text())
+print(f"exit {code}: {summary['points']['dense']} points, files: {len(summary['files'])}")
 ba = summary["ba"]
-print(f"exit {code}; bundle adjustment: {ba['tracks_used']} tracks, reprojection error "
-      f"{ba['reproj_error_before_px']['mean']:.2f} -> {ba['reproj_error_after_px']['mean']:.2f} px")""",
-    """import trimesh
-glb = trimesh.load(work / "rec" / "scene.glb")  # what Blender or any glTF viewer opens
-print({name: type(g).__name__ for name, g in list(glb.geometry.items())[:3]}, "...", len(glb.geometry), "geometries")""",
-    """from litevggt.viewer import serve
-viewer = serve(work / "rec", port=8080)  # open the printed address in a browser
-print(viewer.url, "shows", viewer.shown_points(), "points of", len(viewer.data.points))
-viewer.stop()  # keep it running instead to look around""",
+if ba is not None:
+    print(f"bundle adjustment: {ba['tracks_used']} tracks, reprojection error "
+          f"{ba['reproj_error_before_px']['mean']:.2f} -> {ba['reproj_error_after_px']['mean']:.2f} px")""",
+    """if have["glb"]:
+    import trimesh
+    glb = trimesh.load(work / "rec" / "scene.glb")  # what Blender or any glTF viewer opens
+    print({name: type(g).__name__ for name, g in list(glb.geometry.items())[:3]}, "...", len(glb.geometry), "geometries")
+else:
+    print("no GLB: pip install 'litevggt[glb]'")""",
+    """if have["viewer"]:
+    from litevggt.viewer import serve
+    viewer = serve(work / "rec", port=8080)  # open the printed address in a browser
+    print(viewer.url, "shows", viewer.shown_points(), "points of", len(viewer.data.points))
+    viewer.stop()  # keep it running instead to look around
+else:
+    print("no viewer: pip install 'litevggt[viewer]'")""",
 ]
 
 INSIDE = [
