@@ -2,31 +2,31 @@
 
 The pipeline of upstream VGGT's ``demo_colmap.py --use_ba``, on litevggt's arrays:
 
-1. **Keypoints** in a few query frames (:func:`query_frames`: evenly spaced, frame 0 first) with an
-   OpenCV detector (:func:`detect_keypoints`: SIFT, ORB or Shi-Tomasi corners; no weights).
-2. **Tracks** of every keypoint through all frames (:class:`Tracks`): with the model's track head
-   (:class:`HeadTracker`: the head's feature maps from the forward that also predicted the cameras;
+1. **Keypoints** in a few query frames (`query_frames`: evenly spaced, frame 0 first) with an
+   OpenCV detector (`detect_keypoints`: SIFT, ORB or Shi-Tomasi corners; no weights).
+2. **Tracks** of every keypoint through all frames (`Tracks`): with the model's track head
+   (`HeadTracker`: the head's feature maps from the forward that also predicted the cameras;
    other query frames are tracked by putting that frame first, which the tracker assumes) or with
-   OpenCV's pyramidal Lucas-Kanade flow (:func:`track_opencv`, chained frame to frame with a
+   OpenCV's pyramidal Lucas-Kanade flow (`track_opencv`, chained frame to frame with a
    forward-backward check), for models whose track head is not trained.
-3. **Filtering and triangulation** with the predicted cameras (:func:`triangulate`): observations
+3. **Filtering and triangulation** with the predicted cameras (`triangulate`): observations
    below the visibility / confidence thresholds, outside the image, or whose image patch does not
-   match the query frame's (:func:`patch_ncc`) are dropped; each track is
+   match the query frame's (`patch_ncc`) are dropped; each track is
    triangulated (linear multi-view DLT), observations whose reprojection error exceeds
    ``max_reproj_error`` are dropped and the track triangulated again; tracks with fewer than
    ``min_track_length`` observations, a point behind a camera or a triangulation angle below
    ``min_tri_angle_deg`` are dropped.
-4. **Bundle adjustment** with pycolmap (:func:`bundle_adjust`): poses, points and focal lengths
+4. **Bundle adjustment** with pycolmap (`bundle_adjust`): poses, points and focal lengths
    refined with a robust (Cauchy) loss (focal lengths on request); the gauge fixed by two cameras (COLMAP's
    ``TWO_CAMS_FROM_WORLD``: the first camera's pose and the second camera's distance from it), so the
    refined cameras stay in the predicted frame and scale and the depth maps still fit them.
 5. **A guard**: the result replaces the predictions only when it lowers the mean reprojection error of
    the kept observations (measured with the same code before and after); otherwise the predictions
-   stay and :attr:`BAResult.reason` says why. Too few tracks leave the predictions too.
+   stay and `BAResult.reason` says why. Too few tracks leave the predictions too.
 
-Conventions are litevggt's (:mod:`litevggt.io.export`): camera-from-world ``[S, 3, 4]`` extrinsics,
+Conventions are litevggt's (`litevggt.io.export`): camera-from-world ``[S, 3, 4]`` extrinsics,
 pinhole intrinsics with pixel centres at integer coordinates (the half-pixel shift to COLMAP's
-convention happens only inside :func:`bundle_adjust`), pixel ``(x, y)`` at the model's resolution.
+convention happens only inside `bundle_adjust`), pixel ``(x, y)`` at the model's resolution.
 
 pycolmap is optional: ``pip install 'litevggt[ba]'``.
 """
@@ -174,7 +174,7 @@ class Tracks:
 
 @dataclass
 class BAResult:
-    """What :func:`refine_cameras` gives back.
+    """What `refine_cameras` gives back.
 
     Attributes:
         extrinsics: ``[S, 3, 4]`` refined (or, when not applied, the predicted) camera-from-world.
@@ -259,7 +259,7 @@ def track_opencv(images: np.ndarray, query: int, points: np.ndarray, window: int
         points: ``[N, 2]`` pixel (x, y).
 
     Returns:
-        :class:`Tracks` with vis 1 where tracked, 0 where lost; conf = vis.
+        `Tracks` with vis 1 where tracked, 0 where lost; conf = vis.
     """
     import cv2
 
@@ -294,7 +294,7 @@ def track_opencv(images: np.ndarray, query: int, points: np.ndarray, window: int
 class HeadTracker:
     """The model's track head, reusing the feature maps of the forward that predicted the cameras.
 
-    Use as a context manager around that forward, passing :attr:`query_points` (frame 0's keypoints)
+    Use as a context manager around that forward, passing `query_points` (frame 0's keypoints)
     to the model: a forward hook on ``model.track_head.feature_extractor`` keeps its feature maps
     (``[1, S, C, H/2, W/2]``), so tracking from the other query frames costs only the tracker
     (the frame is put first, as the tracker expects its queries in frame 0, and the order restored).
@@ -595,12 +595,12 @@ def refine_cameras(images: np.ndarray, extrinsics: np.ndarray, intrinsics: np.nd
     Args:
         images: ``[S, H, W, 3]`` RGB at the model's resolution (uint8, or float in [0, 1]).
         extrinsics: ``[S, 3, 4]`` predicted camera-from-world; intrinsics: ``[S, 3, 3]``.
-        options: :class:`BAOptions`.
-        track: ``track(query_frame, points [N, 2]) -> Tracks``; default :func:`track_opencv`.
+        options: `BAOptions`.
+        track: ``track(query_frame, points [N, 2]) -> Tracks``; default `track_opencv`.
         keypoints: keypoints already detected per query frame (e.g. frame 0's, given to the model).
 
     Returns:
-        :class:`BAResult`; its ``stats`` is what ``summary.json`` reports under ``"ba"``.
+        `BAResult`; its ``stats`` is what ``summary.json`` reports under ``"ba"``.
     """
     require_pycolmap()
     t0 = time.perf_counter()
@@ -736,7 +736,7 @@ class BARun:
         return ctx()
 
     def refine(self, images: np.ndarray, extrinsics, intrinsics, pred: dict | None = None) -> BAResult:
-        """:func:`refine_cameras` with the tracker chosen; ``images`` ``[S, H, W, 3]`` in [0, 1]."""
+        """`refine_cameras` with the tracker chosen; ``images`` ``[S, H, W, 3]`` in [0, 1]."""
         track = None
         keypoints = None
         if self.tracker == "head":

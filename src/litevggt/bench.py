@@ -126,7 +126,7 @@ def make_images(frames: int, hw: tuple[int, int], seed: int = 0, device: str | t
 
 
 def build_model(cfg: VGGTConfig, seed: int, device: torch.device) -> VGGT:
-    """The random-weight base model every variant shares (:func:`litevggt.load` with ``source=None``)."""
+    """The random-weight base model every variant shares (`litevggt.load` with ``source=None``)."""
     return load(None, config=cfg, seed=seed, device=device).eval()
 
 

@@ -375,7 +375,7 @@ def check_compatible(model: nn.Module, sd: Mapping[str, Tensor], strict: bool = 
 
 def check_checkpoint(model: nn.Module, raw: Mapping[str, Any], strict: bool = True
                      ) -> tuple[dict[str, Tensor], FilterReport, list[str], list[str]]:
-    """Every check :func:`load_into` makes, without loading: ``(state dict, report, missing, unexpected)``.
+    """Every check `load_into` makes, without loading: ``(state dict, report, missing, unexpected)``.
 
     ``model`` may live on the meta device, so that a checkpoint is checked against an architecture
     before a (possibly 1B-parameter) model is built.
@@ -391,9 +391,9 @@ def load_into(model: nn.Module, source: str | os.PathLike | Mapping[str, Any], s
               map_location: str | torch.device = "cpu") -> FilterReport:
     """Read, filter, check, then load. The model is untouched if any check fails.
 
-    Checks, in order: the layout (:func:`filter_checkpoint`); the keys of heads the model disabled
-    (:func:`drop_disabled_heads`: checked against the full architecture, then dropped); keys, shapes and
-    dtypes (:func:`check_compatible`); finiteness of every weight (:func:`check_finite`).
+    Checks, in order: the layout (`filter_checkpoint`); the keys of heads the model disabled
+    (`drop_disabled_heads`: checked against the full architecture, then dropped); keys, shapes and
+    dtypes (`check_compatible`); finiteness of every weight (`check_finite`).
     """
     sd, report, missing, unexpected = check_checkpoint(model, read_checkpoint(source, map_location=map_location),
                                                        strict=strict)

@@ -304,7 +304,7 @@ class ResultDir:
       link stays as it was (a dangling link is refused).
     - The new folder gets the mode of the folder it replaces (a new one: the umask's default).
     - The current folder, a folder above it and a mount point cannot be swapped and are refused by name;
-      so is an ``--out`` that holds anything the user named (see :meth:`check_inputs`).
+      so is an ``--out`` that holds anything the user named (see `check_inputs`).
     """
 
     def __init__(self, out: Path, overwrite: bool) -> None:
@@ -754,7 +754,7 @@ def _set_attention(model, name: str):
 
 
 def _plan_memory(cfg, merge, S: int, H: int, W: int, device, precision: str, mode: str, weights_loaded: bool):
-    """:func:`litevggt.costs.choose` for this run's device; a refusal becomes a UserError."""
+    """`litevggt.costs.choose` for this run's device; a refusal becomes a UserError."""
     from .costs import InsufficientMemory, choose
 
     try:
@@ -843,7 +843,7 @@ def resolve_model(args: argparse.Namespace):
 
 def build_model(cfg, merge, ckpt: str | None, device, fp8: str):
     """LiteVGGT from a checkpoint (strict; disabled heads dropped after a check) or the random demo model,
-    through :func:`litevggt.load`; every error it raises becomes one line."""
+    through `litevggt.load`; every error it raises becomes one line."""
     from .checkpoint import CheckpointError
     from .lite import load
     from .testing import set_constant_fov
@@ -888,7 +888,7 @@ def write_outputs(out: Path, r: dict, names: list[str], infos: Sequence[Any], ar
                   ba=None) -> dict:
     """points.ply, sparse/0 (COLMAP), cameras.json, depth/, images/ (and scene.glb) into `out`, atomically.
 
-    With ``ba`` (a :class:`litevggt.ba.BAResult`), the COLMAP model holds its triangulated points with
+    With ``ba`` (a `litevggt.ba.BAResult`), the COLMAP model holds its triangulated points with
     their observations (and one shared camera when it adjusted one); the cameras in ``r`` are its refined ones.
 
     Cameras are written for the original photos (``--cameras original``, the default: the resize,
@@ -1062,7 +1062,7 @@ def describe_checkpoint(source: str, config: str | None = None, no_points_head: 
 
 
 def view(args: argparse.Namespace) -> int:
-    """``litevggt view DIR``: serve the folder until Ctrl-C (see :mod:`litevggt.viewer`)."""
+    """``litevggt view DIR``: serve the folder until Ctrl-C (see `litevggt.viewer`)."""
     try:
         from .viewer import NotAResult, ServeError, serve
         viewer = serve(args.dir, host=args.host, port=args.port, max_points=args.max_points)

@@ -2,10 +2,10 @@
 
 Three parts, one module (issue 23: one cost model):
 
-- **Compute** (:func:`forward_cost`): FLOPs and bytes per stage of one forward pass.
-- **Memory** (:func:`estimate`, :func:`plan_low_memory`): the peak memory of a forward and the
+- **Compute** (`forward_cost`): FLOPs and bytes per stage of one forward pass.
+- **Memory** (`estimate`, `plan_low_memory`): the peak memory of a forward and the
   low-memory settings that fit a budget.
-- **Communication** (:func:`predict`, :func:`speedup_table`): time and traffic of the sequence-parallel
+- **Communication** (`predict`, `speedup_table`): time and traffic of the sequence-parallel
   forward over R ranks.
 
 Compute
@@ -13,7 +13,7 @@ Compute
 Analytic cost model of a VGGT forward pass: FLOPs and memory traffic per stage.
 
 Used by the benchmark to print, next to each measured speedup, the speedup that the token counts
-allow. Peak memory is :mod:`litevggt.costs`'s.
+allow. Peak memory is `litevggt.costs`'s.
 
 Per transformer block over ``n`` sequences of ``L`` tokens, width C, MLP ratio r:
 
@@ -24,7 +24,7 @@ Per transformer block over ``n`` sequences of ``L`` tokens, width C, MLP ratio r
   tokens that enter attention), counted op by op as reads + writes in the activation dtype.
 
 Token merging changes only the global blocks: attention and the output projection run on K of
-N = S*P tokens (K from :func:`litevggt.merge.count_kept`), qkv, the MLP and norms still run on
+N = S*P tokens (K from `litevggt.merge.count_kept`), qkv, the MLP and norms still run on
 all N, and each plan costs ``2 * N_src * N_abs * C`` FLOPs for the similarity search.
 The time of a stage is ``matmul_flops / matmul_rate + attn_flops / attn_rate + bytes / bandwidth``
 with machine rates that the benchmark measures at start-up.
@@ -34,7 +34,7 @@ Memory
 Memory planner: the peak memory of a forward pass, predicted before it runs, and the low-memory
 settings that fit a budget.
 
-:func:`estimate` adds up, for a configuration, frame count, resolution, precision and mode, the
+`estimate` adds up, for a configuration, frame count, resolution, precision and mode, the
 bytes that are alive at the peak of each phase (patch embedding, the aggregator's last layers, the
 heads) and returns the largest. The terms, counted from the code (``U = B*S*P*C`` elements, one
 [B, N, C] tensor; ``r`` = MLP ratio; ``s``, ``a``, ``n`` = bytes per element of the residual stream,
@@ -53,20 +53,20 @@ of linear outputs and of LayerNorm outputs):
 * heads: the dense outputs (depth, points and their confidences, float32; zero on the device when
   offloaded) and per head chunk of frames the DPT's full-resolution temporaries.
 
-:func:`plan_low_memory` tries the settings from fastest to leanest (taps on the device, then
+`plan_low_memory` tries the settings from fastest to leanest (taps on the device, then
 offloaded; head chunks 8, 4, 2, 1) and returns the first that fits, or None.
 
 Communication
 -------------
 Communication + compute cost model of sequence-parallel inference over R ranks.
 
-Compute per rank is :func:`litevggt.costs.forward_cost`'s, split as the sharded forward splits it:
+Compute per rank is `litevggt.costs.forward_cost`'s, split as the sharded forward splits it:
 everything per frame (patch embedding, frame blocks, the depth/point heads, qkv/MLP of the global
 blocks) over S/R frames; global attention ``4 (N/R) N C`` FLOPs (VGGT*) or ``4 (K/R) K C``
 (LiteVGGT, attention split by slots); the similarity search of each plan split by sources; the
 camera head and the partition run on every rank (tiny).
 
-Bytes each rank receives per global layer (what :class:`~litevggt.distributed.comm.CommLog` logs),
+Bytes each rank receives per global layer (what `CommLog` logs),
 with b the activation bytes (2 for bf16) and R ranks:
 
 * VGGT*: keys and values of all tokens, all-gather: ``2 N C b (R-1)/R``;
@@ -178,7 +178,7 @@ def forward_cost(cfg: VGGTConfig, frames: int, height: int, width: int, merge: M
                  batch: int = 1, dtype_bytes: int = 4, attention: Any = None) -> ForwardCost:
     """FLOPs and bytes per stage of one forward pass (heads approximated by their dominant convs).
 
-    ``attention``: a training-free method: an :class:`~litevggt.merge.attention_method.AttentionMethod` (its
+    ``attention``: a training-free method: an `AttentionMethod` (its
     ``attention_flops`` per global layer, over the kept slots where composed with merging) or Co-Me."""
     (h, w, P), T, C = cfg.tokens_per_frame(height, width), cfg.patch_start_idx, cfg.embed_dim
     S, B = frames, batch

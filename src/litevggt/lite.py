@@ -1,11 +1,11 @@
-"""The public models and the one way to build them: :class:`VGGT`, :class:`LiteVGGT` and :func:`load`.
+"""The public models and the one way to build them: `VGGT`, `LiteVGGT` and `load`.
 
-- :class:`VGGT` is the network (:class:`litevggt.models.vggt.VGGTModel`) with loading
+- `VGGT` is the network (`litevggt.models.vggt.VGGTModel`) with loading
   (``from_pretrained``) and low-memory inference (``enable_low_memory``), which wrap the model from
   outside: the network itself imports nothing above it.
-- :class:`LiteVGGT` is VGGT whose aggregator's global attention runs over merged tokens (the method:
-  :mod:`litevggt.merge`; wired in by the adapter :mod:`litevggt.engine.patch`).
-- :func:`load`: weights, then merging, then FP8, then the device (timm's ``create_model`` idea).
+- `LiteVGGT` is VGGT whose aggregator's global attention runs over merged tokens (the method:
+  `litevggt.merge`; wired in by the adapter `litevggt.engine.patch`).
+- `load`: weights, then merging, then FP8, then the device (timm's ``create_model`` idea).
   ``VGGT.from_pretrained`` and ``LiteVGGT.from_vggt`` are thin calls into it. FP8 is never switched on
   implicitly: ``fp8="off"`` is the default everywhere.
 """
@@ -61,11 +61,11 @@ class VGGT(VGGTModel):
         """Run inference in frame and token chunks with compact (optionally offloaded) taps.
 
         Off by default. Inference only (the forward refuses with autograd enabled). In float32 the
-        outputs equal the normal forward's within 1e-5 (relative). See :mod:`litevggt.lowmem`;
-        :func:`litevggt.costs.plan_low_memory` picks settings that fit a memory budget.
+        outputs equal the normal forward's within 1e-5 (relative). See `litevggt.lowmem`;
+        `litevggt.costs.plan_low_memory` picks settings that fit a memory budget.
 
         Args:
-            config: a :class:`~litevggt.lowmem.LowMemoryConfig`, or None to build one from ``kwargs``
+            config: a `LowMemoryConfig`, or None to build one from ``kwargs``
                 (``frame_chunk``, ``token_chunk``, ``query_chunk``, ``head_chunk``, ``tap_dtype``,
                 ``taps="device"|"cpu"``, ``offload_outputs``, ``pin_memory``).
 
@@ -117,8 +117,9 @@ class VGGT(VGGTModel):
         atomic_write_json(folder / CONFIG_JSON, doc)
         return folder
 
-    def push_to_hub(self, repo_id: str, *, private: bool | None = None, commit_message: str = "litevggt model",
-                    token: str | None = None) -> str:
+    def push_to_hub(
+        self, repo_id: str, *, private: bool | None = None, commit_message: str = "litevggt model", token: str | None = None
+    ) -> str:
         """``save_pretrained`` into a temporary folder and upload it to the Hugging Face repo ``repo_id`` (created
         when missing). Returns the commit's URL."""
         import tempfile
@@ -145,7 +146,7 @@ class VGGT(VGGTModel):
         device: str | torch.device | None = None,
         fp8: str | None = "off",
     ) -> "VGGT":
-        """Build a model and load weights strictly (a thin call into :func:`load`).
+        """Build a model and load weights strictly (a thin call into `load`).
 
         Args:
             source: a ``.pt``/``.pth`` file (loaded with ``weights_only=True``), a ``.safetensors`` file,
@@ -156,7 +157,7 @@ class VGGT(VGGTModel):
             strict: refuse missing or unexpected keys (the default). With ``strict=False`` the
                 incompatible keys are logged by name, never ignored silently.
             device: move the model there after loading.
-            fp8: ``"off"`` (default) or an FP8 backend (see :mod:`litevggt.quant`); never on implicitly.
+            fp8: ``"off"`` (default) or an FP8 backend (see `litevggt.quant`); never on implicitly.
         """
         model = load(source, merge=None, config=config, strict=strict, map_location=map_location, device=device, fp8=fp8)
         assert isinstance(model, VGGT)  # load builds the class its merge argument selects
@@ -165,7 +166,7 @@ class VGGT(VGGTModel):
 
 # ---------------------------------------------------------------------------------------- our classes
 class LiteAggregator(MergingAggregatorMixin, Aggregator):
-    """Drop-in replacement of :class:`Aggregator` (same inputs, outputs and state-dict keys) whose
+    """Drop-in replacement of `Aggregator` (same inputs, outputs and state-dict keys) whose
     global blocks attend over merged tokens.
 
     Args:
@@ -193,7 +194,7 @@ _SUBCLASSES[(MergingAggregatorMixin, Aggregator)] = LiteAggregator
 class LiteVGGT(VGGT):
     """VGGT with geometry-aware cached token merging in the aggregator's global attention.
 
-    Same state dict as :class:`VGGT` (it loads the official checkpoint strictly).
+    Same state dict as `VGGT` (it loads the official checkpoint strictly).
 
     Args:
         config: the architecture (VGGT-1B by default).
@@ -226,10 +227,10 @@ class LiteVGGT(VGGT):
         device: str | torch.device | None = None,
         fp8: str | None = "off",
     ) -> "LiteVGGT":
-        """Build a LiteVGGT (a thin call into :func:`litevggt.load`).
+        """Build a LiteVGGT (a thin call into `litevggt.load`).
 
         Args:
-            source: a :class:`VGGT` or any VGGT-structured module, upstream's included (its tensors
+            source: a `VGGT` or any VGGT-structured module, upstream's included (its tensors
                 are shared, not copied; the source is left unpatched), a checkpoint path / folder /
                 Hugging Face repo id, or a state dict.
             merge: the merge configuration (the paper's method by default).
@@ -260,21 +261,21 @@ def load(
     map_location: str | torch.device = "cpu",
     seed: int | None = None,
 ) -> nn.Module:
-    """Build a VGGT (``merge=None``) or a LiteVGGT (a :class:`MergeConfig`) from `source`: the one builder
+    """Build a VGGT (``merge=None``) or a LiteVGGT (a `MergeConfig`) from `source`: the one builder
     behind ``VGGT.from_pretrained``, ``LiteVGGT.from_vggt``, the command line, ``eval`` and ``bench``.
 
     Args:
         source: a checkpoint (``.pt``/``.pth``/``.bin`` read with ``weights_only=True``,
             ``.safetensors``, a hub-style folder, a Hugging Face repo id, a state dict, or the name of a
             checkpoint shipped with the package: ``"micro"``, ``"micro-lite"``), or a model:
-            our :class:`VGGT` or any VGGT-structured module (upstream's classes included), whose
+            our `VGGT` or any VGGT-structured module (upstream's classes included), whose
             tensors are shared, not copied (the source module itself is left unpatched).
         merge: None for vanilla VGGT; a MergeConfig for LiteVGGT (``MergeConfig()`` is the paper's).
         config: the architecture (a VGGTConfig or a preset name); default VGGT-1B for checkpoints,
             the source's own for our VGGT, the matching preset for a foreign module.
             With ``source=None`` (random weights, for tests and benchmarks) it is required.
         fp8: ``"off"`` (default) | ``"auto"`` | ``"te"`` | ``"torch"`` | ``"emulate"``: quantise the
-            aggregator's linear layers (:func:`litevggt.quant.apply_fp8`). None means "off".
+            aggregator's linear layers (`litevggt.quant.apply_fp8`). None means "off".
         device: move the model there (after loading, before FP8).
         strict: refuse missing or unexpected checkpoint keys (default).
         map_location: where checkpoint tensors are read to.

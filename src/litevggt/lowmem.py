@@ -1,12 +1,12 @@
 """Low-memory inference: the aggregator's blocks in frame and token chunks, taps stored compactly.
 
-This module holds the settings (:class:`LowMemoryConfig`) and the tap storage (:class:`TapStore`);
-the chunked steps are :class:`litevggt.engine.Runner`'s, the runner of every forward beyond the
+This module holds the settings (`LowMemoryConfig`) and the tap storage (`TapStore`);
+the chunked steps are `litevggt.engine.Runner`'s, the runner of every forward beyond the
 plain one (so low memory combines with merging and with sequence parallelism).
 
 A normal forward keeps, besides the residual stream ``x`` [B, N, C] (N = S*P tokens), every block's
 temporaries over all N tokens at once (norm output, qkv, the MLP's 4C hidden) and the kept layers
-(taps, 4 x [B, S, P, 2C]). :meth:`litevggt.VGGT.enable_low_memory` switches the model to the path in
+(taps, 4 x [B, S, P, 2C]). `litevggt.VGGT.enable_low_memory` switches the model to the path in
 chunks, where
 
 * the patch embedding and the frame blocks run over chunks of ``frame_chunk`` frames, written back
@@ -27,7 +27,7 @@ inference only: with autograd enabled the forward refuses (wrap the call in
 ``torch.inference_mode()``). Host copies run on the compute stream (asynchronous for the host, not
 overlapped with GPU compute); the aggregator waits for them before it returns offloaded taps.
 
-:func:`litevggt.costs.estimate` predicts the peak of each mode and :func:`litevggt.costs.
+`litevggt.costs.estimate` predicts the peak of each mode and :func:`litevggt.costs.
 plan_low_memory` picks the chunk sizes and tap placement that fit a memory budget.
 """
 

@@ -1,12 +1,12 @@
 """What the command lines share: the model configuration, the device, free memory, exit codes.
 
-Used by ``litevggt`` (:mod:`litevggt.cli`) and ``litevggt eval`` (:mod:`litevggt.eval.runner`), so that
+Used by ``litevggt`` (`litevggt.cli`) and ``litevggt eval`` (`litevggt.eval.runner`), so that
 ``--config`` and ``--device`` mean the same in both and an error ends both the same way. torch and the
 model code are imported inside the functions: importing this module is cheap.
 
-Exit codes (:func:`exit_code`): 0 success, 2 a mistake in the command line or its inputs (one line, no
+Exit codes (`exit_code`): 0 success, 2 a mistake in the command line or its inputs (one line, no
 traceback), 1 any other failure, 130 interrupted by Ctrl-C (SIGINT), 143 terminated by SIGTERM (raised as
-:class:`Interrupted` by the command line's signal handler).
+`Interrupted` by the command line's signal handler).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class UsageError(ValueError):
     """A mistake in the command line or its inputs: reported in one line with exit code 2."""
 
 
-#: Exit codes of the signals the command line turns into :class:`Interrupted`.
+#: Exit codes of the signals the command line turns into `Interrupted`.
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
@@ -75,8 +75,8 @@ def load_config(spec: Optional[str], have_ckpt: bool) -> "VGGTConfig":
     """The architecture named by ``--config``.
 
     Args:
-        spec: None (``vggt-1b`` with a checkpoint, else ``tiny``), a preset name (:data:`CONFIG_PRESETS`),
-            a :class:`~litevggt.config.VGGTConfig` JSON file, or an upstream ``tiny_config.json`` (one with
+        spec: None (``vggt-1b`` with a checkpoint, else ``tiny``), a preset name (`CONFIG_PRESETS`),
+            a `VGGTConfig` JSON file, or an upstream ``tiny_config.json`` (one with
             a ``modules`` section).
         have_ckpt: whether a checkpoint will be loaded (picks the default).
 
@@ -159,9 +159,9 @@ def exit_code(
 
     Call it from the command's ``except (KeyboardInterrupt, Exception) as e:`` clause:
 
-    - ``KeyboardInterrupt`` (Ctrl-C): 130; :class:`Interrupted` carries the signal that
+    - ``KeyboardInterrupt`` (Ctrl-C): 130; `Interrupted` carries the signal that
       raised it: 130 for SIGINT, 143 for SIGTERM. ``"<prog>: interrupted by SIGINT; <interrupted>"``.
-    - :data:`USAGE_ERRORS` and ``usage``: 2, ``"<prog>: error: <message>"`` (an ``OSError``'s file name
+    - `USAGE_ERRORS` and ``usage``: 2, ``"<prog>: error: <message>"`` (an ``OSError``'s file name
       is appended when the message lacks it).
     - anything else: 1, ``"<prog>: unexpected failure: <type>: <message> (rerun with --debug for the
       traceback)"``.

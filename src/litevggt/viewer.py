@@ -1,9 +1,9 @@
 """An interactive viewer for a ``reconstruct`` output folder, served with viser (``litevggt view DIR``).
 
-``pip install 'litevggt[viewer]'``. :func:`load_result` reads the folder (``summary.json`` marks it as
-litevggt's; ``cameras.json``, ``depth/``, ``conf/`` and ``images/``) into a :class:`ViewerData`: one
+``pip install 'litevggt[viewer]'``. `load_result` reads the folder (``summary.json`` marks it as
+litevggt's; ``cameras.json``, ``depth/``, ``conf/`` and ``images/``) into a `ViewerData`: one
 world point per depth pixel (a seeded uniform subset of at most ``max_points``) with its confidence,
-colour and frame. :func:`serve` starts a viser server showing
+colour and frame. `serve` starts a viser server showing
 
 - the point cloud, with a **confidence** slider (the percentage of lowest-confidence points hidden,
   starting at the run's ``--conf-threshold``) and a **point size** slider;
@@ -11,7 +11,7 @@ colour and frame. :func:`serve` starts a viser server showing
 - a **frame** selector: all frames, or one frame's points (its frustum highlighted).
 
 The scene is in the reconstruction's world (VGGT's: the first camera's OpenCV frame), with -y as up.
-:class:`Viewer` gives access to the server and the scene handles (what the browser test checks).
+`Viewer` gives access to the server and the scene handles (what the browser test checks).
 An older output folder without ``images/`` is shown with grey points and untextured frustums.
 """
 
@@ -186,9 +186,9 @@ def load_result(folder, max_points: int = 300_000, seed: int = 0) -> ViewerData:
 
 
 class Viewer:
-    """A running viewer: :attr:`server` (a ``viser.ViserServer``), :attr:`url`, :attr:`point_cloud`
-    (the handle of the shown points), :attr:`frustums`; :meth:`shown_points` counts what is shown;
-    :meth:`stop` ends it."""
+    """A running viewer: `server` (a ``viser.ViserServer``), `url`, `point_cloud`
+    (the handle of the shown points), `frustums`; `shown_points` counts what is shown;
+    `stop` ends it."""
 
     def __init__(self, data: ViewerData, host: str = "127.0.0.1", port: int = 8080) -> None:
         viser = require_viser()
@@ -271,10 +271,10 @@ class Viewer:
 
 
 def serve(folder, host: str = "127.0.0.1", port: int = 8080, max_points: int = 300_000) -> Viewer:
-    """Load ``folder`` (:func:`load_result`) and start serving it; returns the running :class:`Viewer`.
+    """Load ``folder`` (`load_result`) and start serving it; returns the running `Viewer`.
 
     Raises ServeError (a ValueError) for a port outside 0-65535, a host that is not this machine's, or a
-    server that does not start listening within :data:`START_TIMEOUT_S` seconds.
+    server that does not start listening within `START_TIMEOUT_S` seconds.
     """
     require_viser()
     check_address(host, port)

@@ -1,9 +1,9 @@
-"""Write a :class:`~litevggt.data.synthetic.SyntheticScene` in a benchmark's folder layout.
+"""Write a `SyntheticScene` in a benchmark's folder layout.
 
-So that the readers of :mod:`litevggt.eval.datasets` and ``litevggt eval`` run end to end without the real
+So that the readers of `litevggt.eval.datasets` and ``litevggt eval`` run end to end without the real
 data sets:
 
-- :func:`write_scannet`: the processed ScanNet layout FastVGGT reads::
+- `write_scannet`: the processed ScanNet layout FastVGGT reads::
 
       ROOT/scene0000_00/color/<i>.jpg                 RGB (JPEG, as ScanNet's exports)
       ROOT/scene0000_00/depth/<i>.png                 uint16 millimetres (0 = invalid)
@@ -11,7 +11,7 @@ data sets:
       ROOT/scene0000_00/intrinsic/intrinsic_color.txt 4x4 (and intrinsic_depth.txt, the same)
       ROOT/scene0000_00/scene0000_00_vh_clean_2.ply   the reference cloud (vertices only)
 
-- :func:`write_7scenes`: the Microsoft 7-Scenes layout::
+- `write_7scenes`: the Microsoft 7-Scenes layout::
 
       ROOT/<scene>/seq-01/frame-000000.color.png      RGB (PNG)
       ROOT/<scene>/seq-01/frame-000000.depth.png      uint16 millimetres, 65535 = invalid
@@ -20,7 +20,7 @@ data sets:
 
   7-Scenes ships no intrinsics: its protocol fixes ``fx = fy = 525, cx = 320, cy = 240`` at 640 x 480
   (scaled with the image size by the reader). The scene must therefore be rendered with those intrinsics:
-  4:3 images with :data:`SEVEN_SCENES_FOV_X` (see :func:`render_for_7scenes`); other intrinsics are refused.
+  4:3 images with `SEVEN_SCENES_FOV_X` (see `render_for_7scenes`); other intrinsics are refused.
 
 Every file is written under a temporary name and renamed into place.
 """
@@ -105,7 +105,7 @@ def write_scannet(scene: SyntheticScene, root: PathLike, name: str = "scene0000_
 
 def render_for_7scenes(num_frames: int = 8, height: int = 84, width: int = 112, trajectory: str = "handheld",
                        seed: int = 0, **kwargs) -> SyntheticScene:
-    """:func:`~litevggt.data.synthetic.render_scene` with the 7-Scenes protocol camera (4:3 images required)."""
+    """`render_scene` with the 7-Scenes protocol camera (4:3 images required)."""
     if height * 4 != width * 3:
         raise ValueError(f"7-Scenes images are 4:3 (the protocol intrinsics are for 640x480); got {width}x{height}")
     return render_scene(num_frames, height, width, trajectory, seed, fov_x_degrees=SEVEN_SCENES_FOV_X, **kwargs)

@@ -1,13 +1,13 @@
 """Deterministic multi-view scenes with exact ground truth, ray-cast in torch.
 
-A :class:`Scene` is a closed, textured room (floor, ceiling and four walls, tiled with photographs of
+A `Scene` is a closed, textured room (floor, ceiling and four walls, tiled with photographs of
 real surfaces, with framed photographs hung on the walls) holding a few textured axis-aligned boxes
-and spheres. :func:`camera_trajectory` builds a camera path through it (``"orbit"``, ``"walk"`` or
-``"handheld"``), :meth:`Scene.render` ray-casts images and z-depth for any cameras, and
-:func:`render_scene` does both and returns a :class:`SyntheticScene` with images, depth, cameras and a
-reference point cloud. :func:`write_image_folder` stores one as an image folder the command line reads.
+and spheres. `camera_trajectory` builds a camera path through it (``"orbit"``, ``"walk"`` or
+``"handheld"``), `Scene.render` ray-casts images and z-depth for any cameras, and
+`render_scene` does both and returns a `SyntheticScene` with images, depth, cameras and a
+reference point cloud. `write_image_folder` stores one as an image folder the command line reads.
 
-Conventions (the same as VGGT and :mod:`litevggt.utils.geometry`):
+Conventions (the same as VGGT and `litevggt.utils.geometry`):
 
 - World units are metres. The world frame has **y pointing down** (gravity along +y), so a level camera
   looks along the x-z plane; the room is centred at x = z = 0.
@@ -88,7 +88,7 @@ class Material:
     """Surface appearance: a texture, an RGB tint multiplied into it and its mapping.
 
     Args:
-        texture: one of :data:`TEXTURE_NAMES`.
+        texture: one of `TEXTURE_NAMES`.
         tint: RGB multiplier in [0, 1] (grayscale surface textures get their colour from it).
         tile: metres per texture repeat (mirrored repeat, seamless); ``None`` stretches the texture
             once over the whole face / poster / sphere.
@@ -161,7 +161,7 @@ class Poster:
 
 @dataclass(frozen=True)
 class Scene:
-    """A closed room with objects and lights; geometry only, no tensors (see :meth:`random`).
+    """A closed room with objects and lights; geometry only, no tensors (see `random`).
 
     Args:
         room_lo, room_hi: opposite corners of the room box; ``room_lo[1]`` is the ceiling and
@@ -288,7 +288,7 @@ class Scene:
             extrinsics: ``[S, 3, 4]`` camera-from-world ``[R | t]``, OpenCV axes.
             intrinsics: ``[S, 3, 3]`` pinhole, zero skew.
             height, width: image size ``H``, ``W`` in pixels.
-            textures: ``[1, 3, T*256, 384]`` atlas from :func:`load_textures` (loaded when omitted).
+            textures: ``[1, 3, T*256, 384]`` atlas from `load_textures` (loaded when omitted).
             chunk_rays: at most this many rays are cast at once (rows of one frame; memory only, the
                 result does not depend on it).
 
@@ -475,7 +475,7 @@ def load_textures(
     device: Union[str, torch.device] = "cpu",
     dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
-    """Read the bundled textures (:data:`TEXTURE_NAMES`, in that order) into one mip-mapped atlas.
+    """Read the bundled textures (`TEXTURE_NAMES`, in that order) into one mip-mapped atlas.
 
     Each texture is resized to ``256 x 256`` (level 0) and halved 4 times with area averaging; the
     levels are packed as described by ``_atlas_regions``.
@@ -568,7 +568,7 @@ class _SceneTensors:
 
 
 def _plane_ab_np(p: np.ndarray, axis: int, sg: float) -> Tuple[float, float]:
-    """Scalar version of the in-plane coordinates used by :func:`_cast` (see there)."""
+    """Scalar version of the in-plane coordinates used by `_cast` (see there)."""
     x, y, z = p
     a = sg * z if axis == 0 else (-sg * x if axis == 2 else x)
     b = z if axis == 1 else y
@@ -594,7 +594,7 @@ def _cast(
     """Nearest hit, colour and ray parameter of every ray (structure of arrays, elementwise per ray).
 
     Args:
-        geo: scene tables; atlas: ``[1, 3, T*256, 384]`` from :func:`load_textures`.
+        geo: scene tables; atlas: ``[1, 3, T*256, 384]`` from `load_textures`.
         o: ray origins ``(ox, oy, oz)``, each a Python float (one camera) or ``[P]``.
         d: ray directions ``(dx, dy, dz)``, each ``[P]``; camera rays have ``d_cam.z = 1``, so the
             returned parameter is the z-depth.
@@ -846,7 +846,7 @@ def camera_trajectory(
     not the identity. Computed in float64, returned in ``dtype``.
 
     Args:
-        scene: the scene (for its size and centre); kind: one of :data:`TRAJECTORIES`; num_frames: ``S``.
+        scene: the scene (for its size and centre); kind: one of `TRAJECTORIES`; num_frames: ``S``.
 
     Returns:
         ``[S, 3, 4]`` camera-from-world ``[R | t]``.
@@ -982,16 +982,16 @@ def render_scene(
     Args:
         num_frames: ``S`` >= 1.
         height, width: ``H``, ``W`` > 0 (518 x 392 is VGGT's usual landscape input; both are multiples of 14).
-        trajectory: ``"orbit"``, ``"walk"`` or ``"handheld"`` (see :func:`camera_trajectory`).
+        trajectory: ``"orbit"``, ``"walk"`` or ``"handheld"`` (see `camera_trajectory`).
         seed: non-negative integer; the layout, the path and the point sampling each use their own stream.
         num_points: ``M``, size of the reference point cloud.
         fov_x_degrees: horizontal field of view.
         scene: geometry to render instead of ``Scene.random(seed)``.
         device, dtype: of every returned tensor (floating dtype; computed in float32 unless float64).
-        chunk_rays: memory knob of :meth:`Scene.render`.
+        chunk_rays: memory knob of `Scene.render`.
 
     Returns:
-        A :class:`SyntheticScene` (images ``[S, 3, H, W]``, depth ``[S, H, W]``, intrinsics ``[S, 3, 3]``,
+        A `SyntheticScene` (images ``[S, 3, H, W]``, depth ``[S, H, W]``, intrinsics ``[S, 3, 3]``,
         extrinsics ``[S, 3, 4]``, points / colors ``[M, 3]``).
     """
     S = check_int(num_frames, "num_frames")
@@ -1043,11 +1043,11 @@ def write_image_folder(
     (float32 ``[M, 3]``). Every file is written under a temporary name and renamed into place.
 
     Args:
-        scene: a :class:`SyntheticScene`; folder: created if missing.
+        scene: a `SyntheticScene`; folder: created if missing.
         image_format: ``"png"`` (lossless) or ``"jpg"``.
 
     Returns:
-        The folder as a :class:`~pathlib.Path`.
+        The folder as a `Path`.
     """
     if not isinstance(scene, SyntheticScene):
         raise TypeError(f"scene must be a SyntheticScene; got {type(scene).__name__}")

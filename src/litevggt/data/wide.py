@@ -1,23 +1,23 @@
 """Wide-baseline camera paths, varied rooms and exact tracks for the synthetic renderer.
 
-The paths of :func:`litevggt.data.synthetic.camera_trajectory` rotate little (orbit 5 deg per frame,
-walk ~0, handheld 3 deg per frame) and every :meth:`Scene.random` room has the same structure, so a
+The paths of `litevggt.data.synthetic.camera_trajectory` rotate little (orbit 5 deg per frame,
+walk ~0, handheld 3 deg per frame) and every `Scene.random` room has the same structure, so a
 model trained on them sees few large rotations and can memorise the room. This module adds:
 
-- :func:`random_varied_scene`: rooms of varied size and height, wall / floor / ceiling textures and tints
+- `random_varied_scene`: rooms of varied size and height, wall / floor / ceiling textures and tints
   drawn from all bundled textures, 5-10 posters and 2-7 boxes and spheres at random places, lights moved.
-- :func:`wide_trajectory` (kind ``"wide"``): one long path per scene whose heading sweeps ``spread``
+- `wide_trajectory` (kind ``"wide"``): one long path per scene whose heading sweeps ``spread``
   degrees of yaw (drawn per scene, 20-180 deg, so the relative rotations of a sample's frames are spread
   from 0 to ``spread`` and the mean is a poor guess) with independent per-frame pitch (+-25 deg) and
   roll (+-15 deg), and a translation of 0.3-2 m along a random line (parallax). Frames drawn from a
   pool of such a path in path order have relative rotations up to 180 deg.
-- :func:`exact_tracks`: where the 3D point of a query pixel of one frame lands in every frame, and
+- `exact_tracks`: where the 3D point of a query pixel of one frame lands in every frame, and
   whether it is visible there (a depth test), from depth and cameras alone: the correspondences a
   track head would be trained on.
 
-Conventions are those of :mod:`litevggt.data.synthetic` (camera-from-world ``[R | t]``, OpenCV axes,
+Conventions are those of `litevggt.data.synthetic` (camera-from-world ``[R | t]``, OpenCV axes,
 y down, integer pixel centres). Everything is a pure function of its seed (``default_rng([seed, k])``
-streams distinct from :meth:`Scene.random`'s).
+streams distinct from `Scene.random`'s).
 """
 
 from __future__ import annotations
@@ -37,10 +37,10 @@ logger = logging.getLogger(__name__)
 __all__ = ["WIDE_TRAJECTORIES", "ROOM_KINDS", "random_varied_scene", "make_scene", "wide_trajectory",
            "exact_tracks", "relative_rotation_deg"]
 
-#: Extra trajectory kinds (not in :data:`litevggt.data.synthetic.TRAJECTORIES`, whose paths overlap
+#: Extra trajectory kinds (not in `litevggt.data.synthetic.TRAJECTORIES`, whose paths overlap
 #: strongly between neighbours; these do not).
 WIDE_TRAJECTORIES = ("wide",)
-#: Room generators: ``"default"`` is :meth:`Scene.random`, ``"varied"`` :func:`random_varied_scene`.
+#: Room generators: ``"default"`` is `Scene.random`, ``"varied"`` `random_varied_scene`.
 ROOM_KINDS = ("default", "varied")
 
 _SURFACES = ("brick", "gravel", "grass")
@@ -125,7 +125,7 @@ def random_varied_scene(seed: int) -> Scene:
 
 
 def make_scene(seed: int, rooms: str = "default") -> Scene:
-    """``Scene.random(seed)`` (``rooms="default"``) or :func:`random_varied_scene` (``"varied"``)."""
+    """``Scene.random(seed)`` (``rooms="default"``) or `random_varied_scene` (``"varied"``)."""
     if rooms == "default":
         return Scene.random(seed)
     if rooms == "varied":

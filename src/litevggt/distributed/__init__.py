@@ -15,7 +15,7 @@ the plan equal to one process's), and the camera head sees every frame's camera 
         full = sp.gather(pred)                           # whole scene on rank 0 (CPU), None elsewhere
 
 The command line does this under ``torchrun --nproc-per-node N -m litevggt reconstruct ...``.
-:mod:`~litevggt.costs` predicts time and traffic for R ranks.
+`costs` predicts time and traffic for R ranks.
 """
 
 from .comm import CommLog

@@ -2,11 +2,11 @@
 
 Every collective here moves rows along dimension 0 of a contiguous tensor, where the row count may
 differ between ranks (shards of S frames over R ranks need not be equal): blocks are padded to the
-largest count, exchanged, then trimmed. The :class:`CommLog` records, per global layer and purpose,
+largest count, exchanged, then trimmed. The `CommLog` records, per global layer and purpose,
 the payload a rank *receives* under the bandwidth-optimal algorithm of the collective (all-gather:
 the other ranks' blocks, ``(R-1) * block``; all-to-all: the rows
 addressed to it), which is also what it sends. That is the figure the cost model predicts
-(:mod:`litevggt.costs`); NCCL and gloo ring algorithms reach it, naive ones send more.
+(`litevggt.costs`); NCCL and gloo ring algorithms reach it, naive ones send more.
 """
 
 from __future__ import annotations

@@ -2,12 +2,12 @@
 
 ``sp = litevggt.distributed.shard(model, group)`` wraps a model (nothing on it changes: no patch,
 no new attribute); ``sp(images)`` takes this rank's contiguous shard of the frames, [B, Sr, 3, H, W]
-(frame 0 on rank 0; shards of any size >= 1, from :func:`~litevggt.distributed.plan.frame_range`
+(frame 0 on rank 0; shards of any size >= 1, from `frame_range`
 or not) and returns the model's output dict for those frames; ``sp.gather(pred)`` assembles the
 whole scene's predictions on one rank. Every rank must call both (they are collectives).
 
 It is the model's own forward (the aggregator's one block loop and the heads) run with a
-:class:`litevggt.engine.Runner` handed a :class:`ShardComm`. What runs where:
+`litevggt.engine.Runner` handed a `ShardComm`. What runs where:
 
 * patch embedding, frame blocks, the depth and point heads, the track head's feature maps: local,
   on the rank's frames (in chunks when the model has a low-memory setting);
@@ -15,7 +15,7 @@ It is the model's own forward (the aggregator's one block loop and the heads) ru
   are all-gathered (2*N*C elements per layer) and each rank attends for its own queries;
 * a merged global block: every rank builds the single-process plan (any method, official plans
   included) from gathered GA scores and metric, and attends for the slots it owns
-  (:mod:`litevggt.distributed.plan`; O(K*C) per layer);
+  (`litevggt.distributed.plan`; O(K*C) per layer);
 * the camera head and the tracker (attention across frames, over camera tokens / feature maps):
   their inputs are all-gathered and every rank runs them on all frames.
 
@@ -87,7 +87,7 @@ class ShardedVGGT:
     architecture. See the module docstring for what runs where.
 
     Args:
-        model: a :class:`~litevggt.VGGT` or :class:`~litevggt.LiteVGGT` (merging is read from it at
+        model: a `VGGT` or `LiteVGGT` (merging is read from it at
             every call, so ``merge_config`` changes apply). Left unchanged.
         group: the process group (None: the default group, which must be initialised).
         check_weights: compare a checksum of the parameters across ranks (one all-gather).
@@ -136,7 +136,7 @@ class ShardedVGGT:
         """Args:
             images: this rank's frames, [Sr, 3, H, W] or [B, Sr, 3, H, W] in [0, 1] (ranks in frame order).
             query_points: [N, 2] or [B, N, 2] pixel (x, y) in frame 0, the same on every rank (track head).
-            keep_all_layers: as in :meth:`litevggt.VGGT.forward`.
+            keep_all_layers: as in `litevggt.VGGT.forward`.
 
         Returns:
             the model's output dict for this rank's frames (pose_enc [B, Sr, 9], depth [B, Sr, H, W, 1], ...).
@@ -298,5 +298,5 @@ class ShardComm:
 
 
 def shard(model: nn.Module, group: dist.ProcessGroup | None = None, check_weights: bool = True) -> ShardedVGGT:
-    """``model`` with its forward run over frames sharded across ``group`` (see :class:`ShardedVGGT`)."""
+    """``model`` with its forward run over frames sharded across ``group`` (see `ShardedVGGT`)."""
     return ShardedVGGT(model, group, check_weights)

@@ -1,8 +1,8 @@
 """Process groups for sequence-parallel inference: torchrun's environment, or local gloo processes.
 
-:func:`init_from_env` joins the group torchrun describes (NCCL for CUDA devices, gloo otherwise) and
-pins CUDA to ``LOCAL_RANK``; :func:`run_local` starts ``N`` gloo processes on this machine without
-torchrun (tests, the benchmark). The command line's rank handling is :class:`ParallelRun`.
+`init_from_env` joins the group torchrun describes (NCCL for CUDA devices, gloo otherwise) and
+pins CUDA to ``LOCAL_RANK``; `run_local` starts ``N`` gloo processes on this machine without
+torchrun (tests, the benchmark). The command line's rank handling is `ParallelRun`.
 """
 
 from __future__ import annotations
@@ -204,7 +204,7 @@ class ParallelRun:
         """After a failure on this rank: tell the peers at their checkpoint. True if this rank should print.
 
         The lowest failing rank prints (errors that every rank hit alike are printed once); a rank that
-        failed because a peer did (:class:`PeerFailed`) stays quiet.
+        failed because a peer did (`PeerFailed`) stays quiet.
         """
         if isinstance(exc, PeerFailed) or self.reported:
             return False
@@ -226,7 +226,7 @@ class ParallelRun:
         return first == self.rank
 
     def exit_code(self, exc: BaseException, **kwargs: Any) -> tuple[int, str]:
-        """(code, the one line) of :func:`litevggt.runtime.exit_code`, without printing."""
+        """(code, the one line) of `litevggt.runtime.exit_code`, without printing."""
         from ..runtime import exit_code
 
         buf = io.StringIO()
@@ -268,5 +268,5 @@ class NoResults:
 
 
 def parallel_from_env(device: str) -> ParallelRun | None:
-    """A :class:`ParallelRun` under torchrun (``WORLD_SIZE > 1``), None in one process."""
+    """A `ParallelRun` under torchrun (``WORLD_SIZE > 1``), None in one process."""
     return ParallelRun(device) if world_size_from_env() > 1 else None

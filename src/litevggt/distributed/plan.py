@@ -1,19 +1,19 @@
 """Frame shards and where a merge plan's slots live when the frames are split over ranks.
 
-Frames are split into contiguous shards in rank order (:func:`shard_counts`: the first ``S % R``
+Frames are split into contiguous shards in rank order (`shard_counts`: the first ``S % R``
 ranks get one frame more), so frame 0 is on rank 0 and token positions ``[s0*P, s1*P)`` of every
 scene live on the rank holding frames ``[s0, s1)``.
 
 **The plan is the single-process plan.** The plans of a sharded forward are built by the one plan
-pipeline, :class:`~litevggt.merge.plan.ForwardPlans`, handed a communicator: the GA map is per
+pipeline, `ForwardPlans`, handed a communicator: the GA map is per
 frame, so each rank computes it on its own frames and the scores are all-gathered (once per
 forward); at plan layers the normalised metric is all-gathered (``N C`` elements) and every rank
 builds the whole plan with the single process's functions and generator stream, for every method
 (official plans included). That is O(N) integer work per rank and makes protection, anchors, slot
 numbering, padding and ties identical by construction.
 
-**Slot layout** (:func:`shard_layout`). Rank r owns the slots whose kept token is in its frames.
-Per merged layer (:func:`litevggt.merge.attention.attend_merged`) each rank sums q, k, v of its
+**Slot layout** (`shard_layout`). Rank r owns the slots whose kept token is in its frames.
+Per merged layer (`litevggt.merge.attention.attend_merged`) each rank sums q, k, v of its
 tokens into its owned slots plus the rows of *remote* slots its tokens feed (fixed per plan); the
 partial sums of those go to their owners (all-to-all, O(remote*3C)); each owner divides by the slot
 sizes and all-gathers the merged k and v of all K slots (O(K*C)), attends for its owned slots'
@@ -42,7 +42,7 @@ def shard_counts(num_frames: int, world_size: int) -> tuple[int, ...]:
 
 
 def frame_range(num_frames: int, rank: int, world_size: int) -> tuple[int, int]:
-    """(start, stop) of the frames rank ``rank`` holds among ``num_frames`` (see :func:`shard_counts`)."""
+    """(start, stop) of the frames rank ``rank`` holds among ``num_frames`` (see `shard_counts`)."""
     if not 0 <= rank < world_size:
         raise ValueError(f"rank must be in [0, world_size={world_size}); got {rank!r}")
     counts = shard_counts(num_frames, world_size)

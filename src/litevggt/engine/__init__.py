@@ -1,8 +1,8 @@
 """The engine: how the aggregator's one block loop runs beyond the plain forward.
 
-- :mod:`~litevggt.engine.runner`: :class:`Runner`, the strategy handed to the loop (merged global
+- `runner`: `Runner`, the strategy handed to the loop (merged global
   attention, low-memory chunks, frames over several processes, in any combination);
-- :mod:`~litevggt.engine.patch`: the adapter (``patch`` / ``unpatch``) that wires merging into our
+- `patch`: the adapter (``patch`` / ``unpatch``) that wires merging into our
   aggregator and into any VGGT-structured one (upstream's included).
 """
 

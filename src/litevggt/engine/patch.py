@@ -4,11 +4,11 @@
 import: ``global_blocks`` of pre-norm blocks with ``attn.qkv/q_norm/k_norm/rope/proj`` and a
 ``patch_start_idx``) and of its global blocks for memoised subclasses that remember their parent;
 ``unpatch`` restores the original classes; patching adds no parameters or buffers, so state dicts
-are unchanged. :class:`litevggt.LiteVGGT` is our VGGT patched at construction.
+are unchanged. `litevggt.LiteVGGT` is our VGGT patched at construction.
 
-The plans of a forward live in a :class:`~litevggt.merge.plan.ForwardPlans` that the aggregator's
+The plans of a forward live in a `ForwardPlans` that the aggregator's
 forward makes for that call. Our aggregator's one block loop gets them inside a
-:class:`~litevggt.engine.runner.Runner` (with its low-memory setting, if any); a foreign aggregator
+`Runner` (with its low-memory setting, if any); a foreign aggregator
 (upstream's) runs its own loop, so its patched global blocks find the plans the patched forward
 parks on them for that call. After the forward, ``last_merge_stats`` reports what merging did.
 """
@@ -95,9 +95,9 @@ class MergingBlockMixin:
 
 
 class MergingAggregatorMixin:
-    """An aggregator whose forward builds a fresh :class:`ForwardPlans` per call.
+    """An aggregator whose forward builds a fresh `ForwardPlans` per call.
 
-    Modifications: our aggregator runs its loop with a :class:`Runner` holding the plans; a foreign
+    Modifications: our aggregator runs its loop with a `Runner` holding the plans; a foreign
     one gets the plans object on each global block for this call (removed afterwards).
     ``last_merge_stats`` is set to what merging did (None when merging is off). Everything else is the
     parent's forward.
@@ -203,7 +203,7 @@ def patch(model: nn.Module, merge: MergeConfig | None = None) -> nn.Module:
 
 
 def unpatch(model: nn.Module) -> nn.Module:
-    """Undo :func:`patch` in place: original classes back, merge attributes removed."""
+    """Undo `patch` in place: original classes back, merge attributes removed."""
     for m in model.modules():
         parent = getattr(type(m), "_litevggt_parent", None)
         if parent is not None:
@@ -239,8 +239,9 @@ def set_merge_config(model: nn.Module, merge: MergeConfig) -> None:
         ValueError: the model is not patched.
     """
     if not isinstance(merge, MergeConfig):
-        raise TypeError(f"merge must be a litevggt.MergeConfig (e.g. MergeConfig(), MergeConfig.none()); got "
-                        f"{type(merge).__name__} {merge!r}")
+        raise TypeError(
+            f"merge must be a litevggt.MergeConfig (e.g. MergeConfig(), MergeConfig.none()); got {type(merge).__name__} {merge!r}"
+        )
     aggs = [m for m in model.modules() if _MERGE_ATTR in m.__dict__]
     if not aggs:
         raise ValueError("model is not patched; call litevggt.patch(model, merge) first")
@@ -254,8 +255,8 @@ def set_global_attention(model: nn.Module, attention: Any = None) -> nn.Module:
     Args:
         model: a litevggt VGGT / LiteVGGT (or its aggregator). Token merging composes with block-sparse
             attention only; Co-Me runs with neither merging nor low memory (each refused by name).
-        attention: an :class:`litevggt.merge.attention_method.AttentionMethod` (a global attention of its own:
-            ``BlockSparseConfig``, ``AVGGTConfig``, ``HTTMConfig``), :class:`litevggt.merge.come.CoMe`
+        attention: an `litevggt.merge.attention_method.AttentionMethod` (a global attention of its own:
+            ``BlockSparseConfig``, ``AVGGTConfig``, ``HTTMConfig``), `litevggt.merge.come.CoMe`
             (confidence-guided merging in every block), or None.
 
     Returns:

@@ -1,21 +1,21 @@
 """The engine: how the aggregator's one block loop runs when tokens are merged, chunked or sharded.
 
-:meth:`litevggt.models.aggregator.Aggregator.forward` runs one schedule of frame and global steps
-through a runner. :class:`Runner` is the one that every forward beyond the plain one uses; what it
+`litevggt.models.aggregator.Aggregator.forward` runs one schedule of frame and global steps
+through a runner. `Runner` is the one that every forward beyond the plain one uses; what it
 is handed decides where tokens live and how a global step gathers keys and values:
 
-* ``plans`` (a :class:`~litevggt.merge.plan.ForwardPlans`): global layers that merge attend over the
-  plan's slots (:mod:`litevggt.merge.attention`, the one merged attention); the plans are values this
+* ``plans`` (a `ForwardPlans`): global layers that merge attend over the
+  plan's slots (`litevggt.merge.attention`, the one merged attention); the plans are values this
   runner holds for one forward and asks at each global layer, nothing is parked on modules;
-* ``low_memory`` (a :class:`~litevggt.lowmem.LowMemoryConfig`): the patch embedding and frame blocks
+* ``low_memory`` (a `LowMemoryConfig`): the patch embedding and frame blocks
   run over frame chunks and the global blocks over token and query chunks, updating the residual
-  stream in place; the taps live in a :class:`~litevggt.lowmem.TapStore` (inference only);
-* ``shard`` (:class:`litevggt.distributed.forward.ShardComm`): this process holds some frames; an
+  stream in place; the taps live in a `TapStore` (inference only);
+* ``shard`` (`litevggt.distributed.forward.ShardComm`): this process holds some frames; an
   unmerged global layer all-gathers keys and values, a merged one exchanges slot sums
-  (:func:`litevggt.distributed.plan.shard_layout`); the plans are built from gathered scores and
+  (`litevggt.distributed.plan.shard_layout`); the plans are built from gathered scores and
   metric, so every process has the single-process plan (inference only).
 
-Any combination works; with none of them the aggregator's own :class:`DenseRunner` runs.
+Any combination works; with none of them the aggregator's own `DenseRunner` runs.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def _chunks(n: int, size: int):
 def method_block(
     block: Any, x: Tensor, pos: Tensor | None, attend: LayerAttention, num_frames: int, num_special: int, grid: tuple[int, int]
 ) -> Tensor:
-    """A pre-norm block whose attention is a training-free method's (:mod:`litevggt.merge.attention_method`); x [B, N, C]."""
+    """A pre-norm block whose attention is a training-free method's (`litevggt.merge.attention_method`); x [B, N, C]."""
     from ..layers import Attention
 
     B, N, C = x.shape
@@ -91,8 +91,8 @@ class Runner(DenseRunner):
         plans: the merge plans of this forward, or None (no merging).
         low_memory: chunk sizes and tap storage, or None (every block over all held tokens).
         shard: this process's frames and communicator, or None (one process).
-        attention: a training-free method (an :class:`~litevggt.merge.attention_method.AttentionMethod`: a global
-            attention of its own, e.g. block-sparse; :class:`~litevggt.merge.come.CoMe`: confidence-guided merging in
+        attention: a training-free method (an `AttentionMethod`: a global
+            attention of its own, e.g. block-sparse; `CoMe`: confidence-guided merging in
             every block), or None. An AttentionMethod runs in every mode but low memory over merged slots; Co-Me in
             the normal forward only (refused by name elsewhere).
     """
@@ -243,7 +243,7 @@ class Runner(DenseRunner):
         return plan
 
     def global_(self, block: Any, x: Tensor, prepared: Any = None) -> Tensor:
-        """One global step with the plan :meth:`prepare` returned (None: attention over every token)."""
+        """One global step with the plan `prepare` returned (None: attention over every token)."""
         slots = None  # another attention over the plan's slots
         if isinstance(prepared, tuple):
             prepared, slots = prepared

@@ -1,5 +1,5 @@
-"""Evaluation: the paper's metrics (:mod:`.metrics`), benchmark readers (:mod:`.datasets`) and the resumable
-``litevggt eval`` runner (:mod:`.runner`) that writes paper-style tables."""
+"""Evaluation: the paper's metrics (`.metrics`), benchmark readers (`.datasets`) and the resumable
+``litevggt eval`` runner (`.runner`) that writes paper-style tables."""
 
 from . import datasets, metrics
 from .datasets import DATASETS, LAYOUTS, EvalDataset, EvalScene, open_dataset

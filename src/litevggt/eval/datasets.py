@@ -1,12 +1,12 @@
 """Readers for the benchmark layouts of the paper's protocols, with their frame sampling.
 
 Each reader validates its folder when it is opened (a missing or malformed folder raises ``ValueError``
-naming the expected layout, :data:`LAYOUTS`), lists its scenes, and loads one scene as an
-:class:`EvalScene`: image paths, ground-truth cameras (camera-from-world ``[S, 3, 4]``, OpenCV axes, GT
+naming the expected layout, `LAYOUTS`), lists its scenes, and loads one scene as an
+`EvalScene`: image paths, ground-truth cameras (camera-from-world ``[S, 3, 4]``, OpenCV axes, GT
 units), and whatever the protocol compares against (depth maps, a reference cloud). Images are read and
-preprocessed by :func:`load_scene_images` (VGGT's ``"crop"``: width ``resolution`` (518), height the
-nearest multiple of 14, centre-cropped to 518 when taller); :func:`depth_to_model_grid` and
-:func:`intrinsics_to_model_grid` carry GT depth and intrinsics onto the same pixel grid.
+preprocessed by `load_scene_images` (VGGT's ``"crop"``: width ``resolution`` (518), height the
+nearest multiple of 14, centre-cropped to 518 when taller); `depth_to_model_grid` and
+`intrinsics_to_model_grid` carry GT depth and intrinsics onto the same pixel grid.
 
 =============  ==========  ==================================================================  ===========
 dataset        protocol    sampling                                                            tested on
@@ -22,11 +22,11 @@ dataset        protocol    sampling                                             
 ``tnt``        tnt         every image (or ``frames`` uniformly spaced)                          hand-made
 =============  ==========  ==================================================================  ===========
 
-"synthetic, end to end": :mod:`litevggt.data.layouts` writes rendered scenes in the layout and
+"synthetic, end to end": `litevggt.data.layouts` writes rendered scenes in the layout and
 ``litevggt eval`` runs on them in the tests. "hand-made": no copy of these data sets exists here; the
 readers were checked on a few files written by the tests in the documented layout (parsing, axis
 conventions, sampling), never on the real data, whose quirks they may not know. The protocols themselves are
-in :mod:`litevggt.eval.runner`.
+in `litevggt.eval.runner`.
 """
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ class EvalScene:
 
 
 class EvalDataset:
-    """Base reader: ``root`` checked on construction, :meth:`scene_names`, :meth:`load`."""
+    """Base reader: ``root`` checked on construction, `scene_names`, `load`."""
 
     name: str = ""
     protocol: str = ""
@@ -283,7 +283,7 @@ def _inv_se3(P: np.ndarray) -> np.ndarray:
 
 
 def _images_in(folder: Path) -> List[Path]:
-    """The image files of ``folder`` (:data:`~litevggt.utils.images.IMAGE_EXTENSIONS`) in natural order."""
+    """The image files of ``folder`` (`IMAGE_EXTENSIONS`) in natural order."""
     return sorted((p for p in folder.iterdir() if p.is_file() and is_image_file(p)), key=lambda p: natural_key(p.name))
 
 
@@ -335,7 +335,7 @@ class ScanNet(EvalDataset):
     Args:
         root: folder of scene folders. gt_root: folder holding ``<scene>/<scene>_vh_clean_2.ply`` when the
             meshes are not inside the scene folders (FastVGGT's ``--gt_ply_dir``).
-        frames: frames per scene (:data:`SCANNET_FRAME_COUNTS`; default 1000).
+        frames: frames per scene (`SCANNET_FRAME_COUNTS`; default 1000).
         num_scenes: ScanNet-50: with more scene folders, every ``len // num_scenes``-th, cut to ``num_scenes``.
         scenes: explicit scene names (overrides ``num_scenes``).
     """

@@ -1,57 +1,57 @@
 """The paper's evaluation metrics: point clouds, alignment, cameras.
 
-Everything is vectorised numpy (float64) with scipy's KD-tree (:class:`scipy.spatial.cKDTree`); no 3D
+Everything is vectorised numpy (float64) with scipy's KD-tree (`scipy.spatial.cKDTree`); no 3D
 library is needed. Units: point-cloud distances are in the units of the ground truth (metres for ScanNet,
 7-Scenes, NRGBD and Tanks and Temples; millimetres for DTU); angles are in degrees; AUCs, precisions,
 recalls and F-scores are percentages in [0, 100].
 
 Point clouds (``pred`` is the reconstruction, ``gt`` the reference; ``d(x, Y) = min_y ||x - y||_2``):
 
-- :func:`accuracy` ``Acc = mean_{p in pred} d(p, gt)``; :func:`completeness` ``Comp = mean_{g in gt} d(g, pred)``
+- `accuracy` ``Acc = mean_{p in pred} d(p, gt)``; `completeness` ``Comp = mean_{g in gt} d(g, pred)``
   (lower is better; ``median=True`` gives the medians that the 7-Scenes logs also print).
-- :func:`overall` ``Overall = (Acc + Comp) / 2`` (DTU).
-- :func:`chamfer_distance` (the ScanNet protocol of FastVGGT, Table 1): ``CD = mean_p min(d(p, gt), tau)
+- `overall` ``Overall = (Acc + Comp) / 2`` (DTU).
+- `chamfer_distance` (the ScanNet protocol of FastVGGT, Table 1): ``CD = mean_p min(d(p, gt), tau)
   + mean_g min(d(g, pred), tau)``, the **sum** of the two directed means with each distance clipped at
-  ``tau`` (``max_dist``, 0.5 m in that protocol), computed after :func:`voxel_downsample` with 5 cm voxels of
-  both clouds and a fixed-seed random subsample to at most 100 000 points each (:func:`random_subsample`,
-  seed 33): see :func:`scannet_chamfer`.
-- :func:`normal_consistency` (7-Scenes / NRGBD): normals from PCA of the ``k = 30`` nearest neighbours
-  (:func:`estimate_normals`, Open3D's default ``estimate_normals()`` search); ``NC = (NC_acc + NC_comp) / 2``
+  ``tau`` (``max_dist``, 0.5 m in that protocol), computed after `voxel_downsample` with 5 cm voxels of
+  both clouds and a fixed-seed random subsample to at most 100 000 points each (`random_subsample`,
+  seed 33): see `scannet_chamfer`.
+- `normal_consistency` (7-Scenes / NRGBD): normals from PCA of the ``k = 30`` nearest neighbours
+  (`estimate_normals`, Open3D's default ``estimate_normals()`` search); ``NC = (NC_acc + NC_comp) / 2``
   with ``NC_acc = mean_p |n_p . n_{nn_gt(p)}|`` and ``NC_comp = mean_g |n_g . n_{nn_pred(g)}|``
   (absolute value: PCA normals have no sign). Higher is better, 1 at most.
-- :func:`precision_recall_f1` (Tanks and Temples): ``P = 100 * frac_p [d(p, gt) < tau]``,
+- `precision_recall_f1` (Tanks and Temples): ``P = 100 * frac_p [d(p, gt) < tau]``,
   ``R = 100 * frac_g [d(g, pred) < tau]``, ``F1 = 2PR / (P + R)``; the paper reports F1 at ``5 tau`` and
-  ``10 tau`` of the per-scene thresholds (:data:`TNT_THRESHOLDS`, :func:`scaled_f1`).
+  ``10 tau`` of the per-scene thresholds (`TNT_THRESHOLDS`, `scaled_f1`).
 
 Alignment (predictions live in an arbitrary similarity frame):
 
-- :func:`umeyama` the closed-form least-squares Sim(3) (``with_scale=True``) or SE(3) transform
-  ``dst ~ s R src + t`` (Umeyama 1991, reflection corrected); :class:`Similarity` applies it.
-- :func:`icp` point-to-point ICP with a correspondence distance (0.1 m in the 7-Scenes protocol), Open3D's
+- `umeyama` the closed-form least-squares Sim(3) (``with_scale=True``) or SE(3) transform
+  ``dst ~ s R src + t`` (Umeyama 1991, reflection corrected); `Similarity` applies it.
+- `icp` point-to-point ICP with a correspondence distance (0.1 m in the 7-Scenes protocol), Open3D's
   stopping rule (30 iterations, relative change of fitness and inlier RMSE below 1e-6).
-- :func:`align_cameras` the Sim(3) that maps predicted camera centres onto the ground truth (Umeyama on the
+- `align_cameras` the Sim(3) that maps predicted camera centres onto the ground truth (Umeyama on the
   centres; when the centres are (nearly) collinear the rotation comes from the camera orientations instead).
 
 Cameras (extrinsics ``[S, 3, 4]`` or ``[S, 4, 4]``, camera-from-world, OpenCV axes):
 
-- :func:`ate` Absolute Trajectory Error: RMSE of ``||c_gt - (s R c_pred + t)||`` over frames after
-  :func:`align_cameras` (units of the GT).
-- :func:`are` Absolute Rotation Error: RMSE of the geodesic angle between the aligned predicted and GT
+- `ate` Absolute Trajectory Error: RMSE of ``||c_gt - (s R c_pred + t)||`` over frames after
+  `align_cameras` (units of the GT).
+- `are` Absolute Rotation Error: RMSE of the geodesic angle between the aligned predicted and GT
   camera rotations (degrees).
-- :func:`rpe` Relative Pose Error over consecutive frames ``(i, i + delta)``: RMSE of the translation
+- `rpe` Relative Pose Error over consecutive frames ``(i, i + delta)``: RMSE of the translation
   norm and of the rotation angle of ``Q_gt^-1 Q_pred`` with ``Q = P_i^-1 P_j`` (``P`` world-from-camera),
   after the same alignment (evo's ``rpe`` with ``delta = 1`` frame, as FastVGGT reports it).
-- :func:`relative_pose_errors` over **all** pairs ``i < j``: the relative pose ``T_ij = E_j E_i^-1``
+- `relative_pose_errors` over **all** pairs ``i < j``: the relative pose ``T_ij = E_j E_i^-1``
   (camera i to camera j, invariant to the world's similarity gauge, so no alignment is needed); rotation
   error = geodesic angle between the GT and predicted ``R_ij``; translation error = angle between the
   directions of ``t_ij`` folded to ``min(a, 180 - a)`` (VGGT's sign ambiguity; an undefined direction counts
-  as 90 degrees). :func:`pose_auc` then gives AUC@T = ``100 * mean_{k=1..T} frac[max(e_R, e_t) < k]``,
+  as 90 degrees). `pose_auc` then gives AUC@T = ``100 * mean_{k=1..T} frac[max(e_R, e_t) < k]``,
   VGGT's definition with 1-degree histogram bins (``calculate_auc_np``); the paper reports 3/5/15/20/30.
 
-Preprocessing: :func:`voxel_downsample` (the centroid of the points in each voxel, voxels anchored at the
-cloud's minimum corner minus half a voxel like Open3D's ``voxel_down_sample``), :func:`random_subsample`
+Preprocessing: `voxel_downsample` (the centroid of the points in each voxel, voxels anchored at the
+cloud's minimum corner minus half a voxel like Open3D's ``voxel_down_sample``), `random_subsample`
 (``numpy.random.RandomState(seed).choice`` without replacement, the legacy generator the protocols use, so
-the same seed picks the same points), :func:`confidence_mask` (an absolute confidence threshold: VGGT's
+the same seed picks the same points), `confidence_mask` (an absolute confidence threshold: VGGT's
 ``depth_conf`` is ``1 + exp(x) >= 1``; FastVGGT keeps ``depth_conf >= 3``).
 """
 
@@ -78,7 +78,7 @@ __all__ = [
 
 #: Tanks and Temples training scenes: the base F1 thresholds (metres) as the paper's Table 3 prints them
 #: (its "x5" row divided by 5); the paper reports F1 at 5x and 10x these. Not checked against the official
-#: evaluation script (not available here); pass your own base threshold to :func:`scaled_f1` if they differ.
+#: evaluation script (not available here); pass your own base threshold to `scaled_f1` if they differ.
 TNT_THRESHOLDS: Dict[str, float] = {
     "Barn": 0.01, "Caterpillar": 0.005, "Courthouse": 0.003, "Ignatius": 0.005, "Meetingroom": 0.01, "Truck": 0.05,
 }
@@ -151,7 +151,7 @@ def chamfer_distance(pred, gt, max_dist: Optional[float] = 0.5, workers: int = 1
 def scannet_chamfer(pred, gt, *, max_dist: float = 0.5, voxel_size: float = 0.05, max_points: int = 100_000,
                     seed: int = 33, workers: int = 1) -> float:
     """The FastVGGT ScanNet-50 Chamfer distance: subsample each cloud to ``max_points`` (fixed seed),
-    downsample with ``voxel_size`` voxels, then :func:`chamfer_distance` clipped at ``max_dist`` (metres)."""
+    downsample with ``voxel_size`` voxels, then `chamfer_distance` clipped at ``max_dist`` (metres)."""
     p = voxel_downsample(random_subsample(as_points(pred, "pred"), max_points, seed), voxel_size)
     g = voxel_downsample(random_subsample(as_points(gt, "gt"), max_points, seed), voxel_size)
     return chamfer_distance(p, g, max_dist=max_dist, workers=workers)
@@ -179,7 +179,7 @@ def estimate_normals(points, k: int = 30, workers: int = 1, chunk: int = 65536) 
 
 def normal_consistency(pred, gt, pred_normals=None, gt_normals=None, *, k: int = 30, workers: int = 1) -> float:
     """``(mean_p |n_p . n_nn_gt(p)| + mean_g |n_g . n_nn_pred(g)|) / 2`` in [0, 1]; normals by
-    :func:`estimate_normals` with ``k`` neighbours unless given."""
+    `estimate_normals` with ``k`` neighbours unless given."""
     p, g = as_points(pred, "pred"), as_points(gt, "gt")
     npred = estimate_normals(p, k, workers) if pred_normals is None else as_points(pred_normals, "pred_normals")
     ngt = estimate_normals(g, k, workers) if gt_normals is None else as_points(gt_normals, "gt_normals")
@@ -342,7 +342,7 @@ def icp(src, dst, max_correspondence_distance: float = 0.1, init: Optional[Simil
     """Point-to-point ICP refining ``init`` (identity) so that ``T(src)`` fits ``dst``.
 
     Each iteration pairs every transformed source point with its nearest ``dst`` point, keeps pairs closer
-    than ``max_correspondence_distance`` and re-solves :func:`umeyama` (rigid unless ``with_scale``) on the
+    than ``max_correspondence_distance`` and re-solves `umeyama` (rigid unless ``with_scale``) on the
     original source points; it stops after ``max_iterations`` or when both the fitness (inlier fraction) and
     the inlier RMSE change by less than the relative tolerances (Open3D's criteria).
 
@@ -451,7 +451,7 @@ def _aligned(pred_extrinsics, gt_extrinsics, align: bool, with_scale: bool) -> T
 
 
 def ate(pred_extrinsics, gt_extrinsics, align: bool = True, with_scale: bool = True) -> float:
-    """Absolute Trajectory Error: RMSE of the camera-centre distances after :func:`align_cameras` (GT units)."""
+    """Absolute Trajectory Error: RMSE of the camera-centre distances after `align_cameras` (GT units)."""
     Ep, Eg = _aligned(pred_extrinsics, gt_extrinsics, align, with_scale)
     d = np.linalg.norm(camera_centers(Ep) - camera_centers(Eg), axis=1)
     return float(np.sqrt((d ** 2).mean()))
@@ -513,7 +513,7 @@ def auc_histogram(rot_err, trans_err, max_threshold: int = 30) -> np.ndarray:
 
 
 def auc_from_histogram(hist, num_pairs: int, threshold: int) -> float:
-    """AUC@threshold in percent from :func:`auc_histogram` counts over ``num_pairs`` pairs."""
+    """AUC@threshold in percent from `auc_histogram` counts over ``num_pairs`` pairs."""
     h = np.asarray(hist, dtype=np.float64)
     if not 1 <= threshold <= len(h):
         raise ValueError(f"threshold must be in [1, {len(h)}] for this histogram; got {threshold}")
@@ -524,7 +524,7 @@ def auc_from_histogram(hist, num_pairs: int, threshold: int) -> float:
 
 def pose_auc(rot_err, trans_err, thresholds: Iterable[int] = AUC_THRESHOLDS) -> Dict[str, float]:
     """``{"auc@T": AUC@T}`` in percent: ``100 * mean_{k=1..T} frac[max(e_R, e_t) < k]`` (VGGT's 1-degree
-    histogram ``calculate_auc_np``), all thresholds read from one :func:`auc_histogram` at the largest one
+    histogram ``calculate_auc_np``), all thresholds read from one `auc_histogram` at the largest one
     (an error of exactly the largest threshold counts, ``numpy.histogram`` closing its last bin)."""
     ths = sorted({int(t) for t in thresholds})
     if not ths or ths[0] < 1:
@@ -539,10 +539,10 @@ def pose_auc(rot_err, trans_err, thresholds: Iterable[int] = AUC_THRESHOLDS) -> 
 # ------------------------------------------------------------------------------------------------
 def pose_accuracy(pred_extrinsics, gt_extrinsics, thresholds: Iterable[int] = (5, 15, 30),
                   auc_thresholds: Iterable[int] = (5, 10, 30)) -> Dict[str, float]:
-    """Relative-pose summary over all pairs ``i < j`` (:func:`relative_pose_errors`):
+    """Relative-pose summary over all pairs ``i < j`` (`relative_pose_errors`):
 
     ``rra@T`` / ``rta@T`` (percent of pairs with rotation / translation-direction error below ``T``
-    degrees), ``auc@T`` (:func:`pose_auc`), ``rot_err`` / ``tdir_err`` (mean pair errors, degrees) and
+    degrees), ``auc@T`` (`pose_auc`), ``rot_err`` / ``tdir_err`` (mean pair errors, degrees) and
     ``rot_err_first`` / ``tdir_err_first`` (the mean over the pairs ``(0, j)``: each frame against the
     first, the reference frame VGGT predicts in). Needs at least 2 frames.
     """

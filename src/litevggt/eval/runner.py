@@ -13,7 +13,7 @@ process's peak RSS on CPU), then the dataset's protocol:
     (``--conf-threshold``; FastVGGT's absolute threshold). Alignment (``--align``): ``cameras`` (default)
     maps the prediction into the GT world with the Umeyama Sim(3) of the predicted onto the GT camera
     centres; ``fastvggt`` reproduces FastVGGT (first GT camera pose, then the ratio of bounding-box
-    diagonals). Metrics: Chamfer distance (:func:`~litevggt.eval.metrics.scannet_chamfer`: 100k points,
+    diagonals). Metrics: Chamfer distance (`scannet_chamfer`: 100k points,
     seed 33, 5 cm voxels, clipped at 0.5 m, the sum of Acc and Comp, which are reported too), ATE / ARE /
     RPE after the camera Sim(3), and the all-pairs pose AUC.
 ``pointmap`` (7-Scenes, NRGBD, DTU: Tables 2 and 4)
@@ -28,14 +28,14 @@ process's peak RSS on CPU), then the dataset's protocol:
     averaged over categories (VGGT's protocol).
 ``tnt`` (Tanks and Temples, Tables 3 and 5)
     Points as for ScanNet, cameras aligned onto the trajectory log by Sim(3), then ``<Scene>_trans.txt``;
-    F1 at 5x and 10x the per-scene threshold (:data:`~litevggt.eval.metrics.TNT_THRESHOLDS`; both clouds
+    F1 at 5x and 10x the per-scene threshold (`TNT_THRESHOLDS`; both clouds
     voxel-downsampled at the base threshold, no crop volume), AUC@30.
 
 Outputs in ``--out``: ``scenes/<method>/<scene>.json`` (one per finished scene, written atomically the
 moment it finishes: an interrupted run loses nothing, and a rerun skips finished scenes; a scene file made
 with different settings stops the run unless ``--restart``), ``results.json`` (everything, per method: the
 means over scenes) and ``results.md`` (the summary table, methods side by side, and a per-scene table).
-Exit codes (:func:`litevggt.runtime.exit_code`, as ``litevggt``): 0 success, 2 bad usage or input (one line),
+Exit codes (`litevggt.runtime.exit_code`, as ``litevggt``): 0 success, 2 bad usage or input (one line),
 1 a scene failed or another error, 130 Ctrl-C (the finished scenes are kept).
 """
 
@@ -143,7 +143,7 @@ class EvalOptions:
 # models
 # ------------------------------------------------------------------------------------------------
 def build_model(method: str, opts: EvalOptions, device: torch.device) -> Tuple[torch.nn.Module, str]:
-    """``(model in eval mode on device, fp8 backend used)``: ``vggt`` = :class:`VGGT`, ``lite`` = LiteVGGT with
+    """``(model in eval mode on device, fp8 backend used)``: ``vggt`` = `VGGT`, ``lite`` = LiteVGGT with
     the paper's merging, ``naive`` = LiteVGGT with naive merging; random weights (seed 0) without a checkpoint."""
     from ..lite import load
     from ..merge import MergeConfig
@@ -163,7 +163,7 @@ def _peak_memory_gib(device: torch.device) -> Tuple[float, str]:
 
 
 def _memory_plan(model, images: torch.Tensor, device: torch.device, mode: str) -> Dict[str, Any]:
-    """Switch the model to the low-memory forward where this scene needs it (:func:`litevggt.costs.choose`;
+    """Switch the model to the low-memory forward where this scene needs it (`litevggt.costs.choose`;
     the weights are on the device already); returns the plan for the scene's record."""
     from ..costs import choose
     from ..runtime import available_memory
@@ -522,7 +522,7 @@ def _load_record(path: Path) -> Optional[Dict[str, Any]]:
 
 def run_eval(opts: EvalOptions) -> Dict[str, Any]:
     """Run (or resume) an evaluation; writes ``scenes/``, ``results.json``, ``results.md`` and returns the
-    results dict (``methods[m]`` = :func:`summarize` of method ``m``, ``per_scene``, ``failed``)."""
+    results dict (``methods[m]`` = `summarize` of method ``m``, ``per_scene``, ``failed``)."""
     ds = open_dataset(opts.dataset, opts.root, **_dataset_options(opts))
     out = Path(opts.out).expanduser()
     if out.exists() and not out.is_dir():
@@ -627,7 +627,7 @@ def _memory_kind(per_scene, device) -> str:
 def compare_methods(dataset: str, root: str, out: str, methods: Sequence[str] = ("vggt", "lite"),
                     **options: Any) -> Dict[str, Any]:
     """Evaluate several methods on one dataset (same frames, same settings); the tables list them side by
-    side. ``options`` are :class:`EvalOptions` fields. Returns :func:`run_eval`'s result."""
+    side. ``options`` are `EvalOptions` fields. Returns `run_eval`'s result."""
     return run_eval(EvalOptions(dataset=dataset, root=str(root), out=str(out), methods=tuple(methods), **options))
 
 

@@ -1,5 +1,5 @@
 """Prediction heads: camera (pose encoding), DPT (depth / world points) and tracking, and
-:func:`build_heads`, which builds them for a :class:`~litevggt.config.VGGTConfig`."""
+`build_heads`, which builds them for a `VGGTConfig`."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
 """File exports of VGGT predictions: PLY point clouds, COLMAP models (binary and text), cameras JSON, depth maps.
 
-numpy arrays in, files out; every writer is atomic (see :func:`atomic_write`; :func:`atomic_write_json` and
-:func:`atomic_write_bytes` are the one-call forms the rest of litevggt writes with). Conventions are in
-:mod:`litevggt.io.export` (cameras, pixels) and :mod:`litevggt.io.colmap` (COLMAP's half-pixel shift).
+numpy arrays in, files out; every writer is atomic (see `atomic_write`; `atomic_write_json` and
+`atomic_write_bytes` are the one-call forms the rest of litevggt writes with). Conventions are in
+`litevggt.io.export` (cameras, pixels) and `litevggt.io.colmap` (COLMAP's half-pixel shift).
 """
 
 from .colmap import (

@@ -1,9 +1,9 @@
-"""What every writer and reader of :mod:`litevggt.io` shares: atomic writes and argument checks.
+"""What every writer and reader of `litevggt.io` shares: atomic writes and argument checks.
 
 The module is private to the package (``_common``); its names are public within it, so
-:mod:`~litevggt.io.export`, :mod:`~litevggt.io.colmap`, :mod:`~litevggt.io.ply` and the rest of
+`export`, `colmap`, `ply` and the rest of
 litevggt import them without reaching into another module's private names. ``atomic_write``,
-``atomic_write_bytes`` and ``atomic_write_json`` are re-exported by :mod:`litevggt.io`.
+``atomic_write_bytes`` and ``atomic_write_json`` are re-exported by `litevggt.io`.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def _write_error(path: Path, e: OSError) -> OSError:
 
 
 def atomic_write_bytes(path: PathLike, data: Union[bytes, str]) -> None:
-    """Write ``data`` (a ``str`` as UTF-8) to ``path`` through :func:`atomic_write`."""
+    """Write ``data`` (a ``str`` as UTF-8) to ``path`` through `atomic_write`."""
     if isinstance(data, str):
         data = data.encode("utf-8")
     with atomic_write(path, "wb") as f:
@@ -101,7 +101,7 @@ def atomic_write_bytes(path: PathLike, data: Union[bytes, str]) -> None:
 
 def atomic_write_json(path: PathLike, obj: Any, *, default: Optional[Callable[[Any], Any]] = None,
                       allow_nan: bool = True) -> None:
-    """Write ``obj`` as JSON (``indent=1``, a final newline) to ``path`` through :func:`atomic_write`.
+    """Write ``obj`` as JSON (``indent=1``, a final newline) to ``path`` through `atomic_write`.
 
     The text is made before the file is opened, so a value JSON cannot hold (``TypeError``; with
     ``allow_nan=False`` a non-finite float: ``ValueError``) raises and leaves nothing behind.

@@ -3,10 +3,10 @@
 Two layers of writers (the package writes COLMAP models; pycolmap or COLMAP read them, and so do the
 tests' readers in ``tests/colmap_reader.py``):
 
-- :func:`write_colmap_binary` and :func:`write_colmap_text` work on COLMAP's own records
-  (:class:`ColmapCamera`, :class:`ColmapImage`, :class:`ColmapPoints3D`) with COLMAP's numbers as they
+- `write_colmap_binary` and `write_colmap_text` work on COLMAP's own records
+  (`ColmapCamera`, `ColmapImage`, `ColmapPoints3D`) with COLMAP's numbers as they
   stand in the files;
-- :func:`write_colmap_model` works on litevggt's arrays (extrinsics, intrinsics, point cloud) and does
+- `write_colmap_model` works on litevggt's arrays (extrinsics, intrinsics, point cloud) and does
   the conversions below. It writes the binary model by default (``binary=False``: text).
 
 Conventions of the array layer:
@@ -22,9 +22,9 @@ Conventions of the array layer:
   observation (a reader subtracts it). The round trip is exact for VGGT's ``(W/2, H/2)`` and for
   any coordinate with a short binary fraction, and within one ulp otherwise.
 - **Names.** COLMAP needs unique, non-empty image names; ``images.txt`` cannot hold whitespace and
-  ``images.bin`` cannot hold NUL. :func:`write_colmap_model` refuses names with whitespace or control
+  ``images.bin`` cannot hold NUL. `write_colmap_model` refuses names with whitespace or control
   characters and duplicates (in both formats, so the two are interchangeable);
-  :func:`colmap_image_names` turns any names into storable, unique ones.
+  `colmap_image_names` turns any names into storable, unique ones.
 - Binary files hold float64 as is; text numbers are written with Python's shortest round-trip
   ``repr``. Either way reading gives the written float64 values back exactly.
 - Each file is written atomically; the three files of a model are not one transaction. A writer
@@ -156,7 +156,7 @@ class ColmapImage:
         tvec: ``[3]`` translation of ``X_cam = R X_world + t``.
         camera_id: id of its camera.
         name: image file name, non-empty, no NUL (the text format also refuses whitespace and
-            control characters: see :func:`colmap_image_names`).
+            control characters: see `colmap_image_names`).
         xys: ``[N, 2]`` 2D observations in COLMAP's pixel convention.
         point3d_ids: ``[N]`` ids of the observed 3D points, ``-1`` for none.
     """
@@ -393,10 +393,10 @@ def write_colmap_text(folder: PathLike, cameras: Cameras, images: Images, points
 
     Args:
         folder: output folder (created).
-        cameras: :class:`ColmapCamera` records (a dict keyed by id or any iterable).
-        images: :class:`ColmapImage` records; each ``camera_id`` must be among the cameras; names unique
+        cameras: `ColmapCamera` records (a dict keyed by id or any iterable).
+        images: `ColmapImage` records; each ``camera_id`` must be among the cameras; names unique
             and free of whitespace and control characters (``images.txt`` splits on whitespace).
-        points3d: :class:`ColmapPoints3D` or None for no points. Track image ids must be among the
+        points3d: `ColmapPoints3D` or None for no points. Track image ids must be among the
             images and each ``POINT2D_IDX`` within that image's 2D points.
 
     Raises:
@@ -466,7 +466,7 @@ def write_colmap_binary(folder: PathLike, cameras: Cameras, images: Images, poin
       uint64 height, float64 params[num_params(model)]``.
     - ``images.bin``: ``uint64 n``; per image ``uint32 image_id, float64 qw qx qy qz tx ty tz,
       uint32 camera_id``, the UTF-8 name ending in NUL, ``uint64 num_points2D``, then per 2D point
-      ``float64 x, y, uint64 point3D_id`` (``2^64 - 1`` for none; ``-1`` in :class:`ColmapImage`).
+      ``float64 x, y, uint64 point3D_id`` (``2^64 - 1`` for none; ``-1`` in `ColmapImage`).
     - ``points3D.bin``: ``uint64 n``; per point ``uint64 point3D_id, float64 x y z, uint8 r g b,
       float64 error, uint64 track_length``, then per track element ``uint32 image_id,
       uint32 point2D_idx``.
@@ -478,9 +478,9 @@ def write_colmap_binary(folder: PathLike, cameras: Cameras, images: Images, poin
 
     Args:
         folder: output folder (created).
-        cameras: :class:`ColmapCamera` records (a dict keyed by id or any iterable); models COLMAP knows.
-        images: :class:`ColmapImage` records; each ``camera_id`` must be among the cameras; names unique.
-        points3d: :class:`ColmapPoints3D` or None for no points (references as in :func:`write_colmap_text`).
+        cameras: `ColmapCamera` records (a dict keyed by id or any iterable); models COLMAP knows.
+        images: `ColmapImage` records; each ``camera_id`` must be among the cameras; names unique.
+        points3d: `ColmapPoints3D` or None for no points (references as in `write_colmap_text`).
 
     Raises:
         ValueError: duplicate ids or names, dangling references, an unknown camera model, ids outside
@@ -658,8 +658,8 @@ def write_colmap_model(
 ) -> None:
     """Write litevggt cameras and a point cloud as a COLMAP model (see the module conventions).
 
-    Binary (``cameras.bin``, ``images.bin``, ``points3D.bin``; :func:`write_colmap_binary`) by default,
-    text (``*.txt``; :func:`write_colmap_text`) with ``binary=False``. Only the three files of the
+    Binary (``cameras.bin``, ``images.bin``, ``points3D.bin``; `write_colmap_binary`) by default,
+    text (``*.txt``; `write_colmap_text`) with ``binary=False``. Only the three files of the
     chosen format are written: files of the other format already in ``folder`` are left as they are
     (a warning is logged, since COLMAP and pycolmap read ``.bin`` first), and so are
     ``rigs.*`` / ``frames.*`` of COLMAP >= 3.12 (also with a warning: COLMAP would pair them with the
@@ -676,7 +676,7 @@ def write_colmap_model(
         names: ``S`` unique image file names without whitespace or control characters.
         points: ``[M, 3]`` finite world points.
         colors: ``[M, 3]`` uint8 or float in ``[0, 1]``.
-        tracks: optional :class:`ColmapTracks` (observations of the points, litevggt pixel convention);
+        tracks: optional `ColmapTracks` (observations of the points, litevggt pixel convention);
             without it every image has no 2D points and every track is empty.
         errors: ``[M]`` reprojection errors, or None for COLMAP's "unknown" (``-1``).
         binary: write the binary model (default) or, if False, the text model.

@@ -1,14 +1,14 @@
 """Exports of VGGT predictions: cameras JSON, depth maps, world point clouds.
 
-Conventions (shared by every writer in :mod:`litevggt.io`):
+Conventions (shared by every writer in `litevggt.io`):
 
 - Extrinsics are **camera-from-world** ``[R | t]`` (``X_cam = R X_world + t``) in OpenCV camera axes
   (x right, y down, z forward), ``[S, 3, 4]`` (a ``[S, 4, 4]`` input is accepted too).
 - Intrinsics are pinhole ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, ``[S, 3, 3]``, in pixels, with
   **pixel centres at integer coordinates** (pixel ``u`` is at ``u``), as VGGT and
-  :mod:`litevggt.utils.geometry` use them. Only the COLMAP files shift this by half a pixel
-  (see :mod:`litevggt.io.colmap`).
-- Every file is written atomically (:func:`litevggt.io.atomic_write`): a crash leaves either the
+  `litevggt.utils.geometry` use them. Only the COLMAP files shift this by half a pixel
+  (see `litevggt.io.colmap`).
+- Every file is written atomically (`litevggt.io.atomic_write`): a crash leaves either the
   previous file or none, never a truncated file under the final name.
 - Inputs are numpy arrays; torch tensors on any device are accepted too and copied to numpy
   (duck-typed on ``.detach()`` / ``.cpu()``; float16/bfloat16 become float32).
@@ -123,7 +123,7 @@ def write_cameras_json(
 
     Layout: ``{"convention": {...}, **meta, "frames": [{"name", "width", "height", "intrinsics" (3x3),
     "camera_from_world" (4x4), "world_from_camera" (4x4), **frame_extra[i]}, ...]}``; the numbers are
-    written with Python's shortest round-trip ``repr``, so :func:`read_cameras_json` gives them back
+    written with Python's shortest round-trip ``repr``, so `read_cameras_json` gives them back
     exactly.
 
     Args:
@@ -214,7 +214,7 @@ def _check_meta(meta: Optional[Mapping[str, Any]]) -> Dict[str, Any]:
 
 
 def read_cameras_json(path: PathLike) -> Dict[str, Any]:
-    """Read a file written by :func:`write_cameras_json`.
+    """Read a file written by `write_cameras_json`.
 
     Returns:
         ``{"names": list[str], "intrinsics": [S, 3, 3], "camera_from_world": [S, 4, 4],
@@ -266,14 +266,14 @@ def write_depth(
 ) -> List[str]:
     """Write per-frame depth maps (and confidences) under ``folder``.
 
-    Files, with ``STEM`` from :func:`unique_stems` of ``names``:
+    Files, with ``STEM`` from `unique_stems` of ``names``:
 
     - ``depth/STEM.npy``: float32 ``[H, W]`` depth, as predicted.
     - ``depth/STEM.png``: 16-bit preview. Pixels with a finite depth ``> 0`` map linearly from the
       frame's ``[depth_min, depth_max]`` to ``1..65535``; ``0`` marks invalid pixels.
     - ``depth/STEM.json``: the preview's scale: ``{"image_name", "depth_min", "depth_max", ...}``;
       decode with ``depth = depth_min + (png - 1) / 65534 * (depth_max - depth_min)`` for ``png >= 1``
-      (:func:`read_depth_preview` does it).
+      (`read_depth_preview` does it).
     - ``conf/STEM.npy``: float32 ``[H, W]`` confidence, if ``conf`` is given.
 
     Args:
@@ -328,7 +328,7 @@ def write_depth(
 
 
 def read_depth_preview(png_path: PathLike) -> np.ndarray:
-    """Decode a preview PNG written by :func:`write_depth` with its JSON sidecar.
+    """Decode a preview PNG written by `write_depth` with its JSON sidecar.
 
     Returns:
         float32 ``[H, W]`` depth quantised to 65534 levels per frame; NaN where the pixel was invalid.
@@ -402,7 +402,7 @@ def points_from_depth(
     """World point cloud (with colours) from depth maps and cameras, vectorised over all pixels.
 
     ``x = (u - cx) z / fx``, ``y = (v - cy) z / fy`` with integer pixel indices ``u, v``, then
-    ``X_world = R^T (X_cam - t)`` (via :func:`litevggt.utils.geometry.unproject_depth_map_to_point_map`).
+    ``X_world = R^T (X_cam - t)`` (via `litevggt.utils.geometry.unproject_depth_map_to_point_map`).
 
     Selection, in this order:
 
@@ -492,7 +492,7 @@ def points_from_depth(
 
 def write_input_images(folder: PathLike, names: Sequence[str], images: Any, quality: int = 90) -> List[str]:
     """``images/STEM.jpg``: the images the model saw (``[S, H, W, 3]`` RGB, uint8 or float in [0, 1]),
-    named like ``depth/`` (:func:`unique_stems`), so that viewers can colour the depth maps. Returns the stems."""
+    named like ``depth/`` (`unique_stems`), so that viewers can colour the depth maps. Returns the stems."""
     imgs = colors_uint8(to_numpy(images, "images"), "images")  # [S, H, W, 3] uint8
     if imgs.ndim != 4 or imgs.shape[-1] != 3:
         raise ValueError(f"images must be [S, H, W, 3]; got {tuple(imgs.shape)}")

@@ -13,7 +13,7 @@ Viewer, gltf-viewer, ...), built with trimesh (``pip install 'litevggt[glb]'``):
 VGGT's: the first camera's OpenCV frame (x right, y down, z forward). The scene is written in the
 **first camera's frame with OpenGL axes**: ``X_glb = diag(1, -1, -1) (R_0 X + t_0)``, so that a
 viewer opens it upright, looking from the first camera into the scene (upstream VGGT's GLB export
-applies the same flip). :data:`OPENCV_TO_GLTF` is that matrix; :func:`glb_transform` the full 4x4.
+applies the same flip). `OPENCV_TO_GLTF` is that matrix; `glb_transform` the full 4x4.
 """
 
 from __future__ import annotations

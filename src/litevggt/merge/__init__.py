@@ -1,16 +1,16 @@
 """Geometry-aware cached token merging (LiteVGGT): the method, apart from any model.
 
-- :mod:`~litevggt.merge.config`: :class:`MergeConfig` (the paper's defaults) and the method table;
-- :mod:`~litevggt.merge.ga`: the GA map (Sobel gradient + pooled token variance);
-- :mod:`~litevggt.merge.plan`: partition, matching, merge/unmerge over a :class:`MergePlan`, and
-  :class:`ForwardPlans`, the one pipeline that builds and caches the plans of a forward;
-- :mod:`~litevggt.merge.official`: official-compatible GA map and plans (``MergeConfig.official()``),
+- `config`: `MergeConfig` (the paper's defaults) and the method table;
+- `ga`: the GA map (Sobel gradient + pooled token variance);
+- `plan`: partition, matching, merge/unmerge over a `MergePlan`, and
+  `ForwardPlans`, the one pipeline that builds and caches the plans of a forward;
+- `official`: official-compatible GA map and plans (``MergeConfig.official()``),
   the official code reproduced token for token, for the official checkpoint;
-- :mod:`~litevggt.merge.attention`: global attention over merged tokens;
-- the peers' training-free methods (issue 25), each a plug-in of :mod:`~litevggt.merge.attention_method`:
-  :mod:`~litevggt.merge.sparse` (block-sparse global attention), :mod:`~litevggt.merge.avggt` (AVGGT),
-  :mod:`~litevggt.merge.httm` (HTTM); and :mod:`~litevggt.merge.come` (Co-Me, merging inside every block);
-- the adapter that wires the method into a model is :mod:`litevggt.engine.patch` (``patch`` / ``unpatch``).
+- `attention`: global attention over merged tokens;
+- the peers' training-free methods (issue 25), each a plug-in of `attention_method`:
+  `sparse` (block-sparse global attention), `avggt` (AVGGT),
+  `httm` (HTTM); and `come` (Co-Me, merging inside every block);
+- the adapter that wires the method into a model is `litevggt.engine.patch` (``patch`` / ``unpatch``).
 """
 
 from .config import METHODS, MergeConfig, MethodSpec

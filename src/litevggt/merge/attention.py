@@ -2,11 +2,11 @@
 
 Every forward uses these functions (the normal one, the low-memory one in token chunks and the
 sequence-parallel one across processes): q, k and v of a block's tokens, after the q/k norms and
-RoPE, are summed into the plan's slots (:func:`accumulate`, in at least float32), divided by the slot
-sizes, attended over the K slots (:func:`attend_merged`, with the plan's key bias), projected, and
-copied back to every token (:func:`unmerge_rows`). What differs between forwards is only which
-tokens a call holds and where their slots live, a :class:`SlotLayout`: one process holds every slot
-(:func:`local_layout`); a process holding some frames owns the slots of its kept tokens and sends
+RoPE, are summed into the plan's slots (`accumulate`, in at least float32), divided by the slot
+sizes, attended over the K slots (`attend_merged`, with the plan's key bias), projected, and
+copied back to every token (`unmerge_rows`). What differs between forwards is only which
+tokens a call holds and where their slots live, a `SlotLayout`: one process holds every slot
+(`local_layout`); a process holding some frames owns the slots of its kept tokens and sends
 partial sums of the others to their owners (``litevggt.distributed.plan.shard_layout``), through a
 communicator handed in (``exchange_rows`` / ``gather_rows``), which this module never imports.
 """
@@ -132,14 +132,14 @@ def attend_merged(
     """Slot means, attention over the K slots, output projection: the table that unmerge reads.
 
     Args:
-        sums: [rows, 3C] from :func:`accumulate`.
+        sums: [rows, 3C] from `accumulate`.
         dtype: the dtype the means are cast back to (that of q, k and v).
         size_weighted: add log(slot size) to each key's logit (proportional attention).
-        mode: how that bias is applied (``MergeConfig.size_weighted_mode``, see :func:`attend_slots`).
+        mode: how that bias is applied (``MergeConfig.size_weighted_mode``, see `attend_slots`).
         comm: the communicator of a sharded layout (``exchange_rows``, ``gather_rows``); None otherwise.
         query_chunk: queries per attention call (None: all at once).
         slot_attention: ``fn(q, k, v) -> out`` over the slot means instead of dense attention (the slots held at
-            once, no bias: block-sparse attention over slots, :func:`litevggt.merge.sparse.sparse_slot_attention`).
+            once, no bias: block-sparse attention over slots, `litevggt.merge.sparse.sparse_slot_attention`).
 
     Returns:
         [rows, C]: the projected attention output of every row of the layout.
@@ -218,8 +218,8 @@ def merged_attention(
         x: [B, L, C] normalised block input (L = N with one process); pos: int64 [B, L, 2] or None.
         plan: the merge plan (K <= N slots per scene).
         size_weighted, mode: the key bias (``MergeConfig.size_weighted``, ``size_weighted_mode``).
-        layout: where the slots live (None: :func:`local_layout`); comm, layer, slot_attention: see
-            :func:`attend_merged`.
+        layout: where the slots live (None: `local_layout`); comm, layer, slot_attention: see
+            `attend_merged`.
     Returns: [B, L, C], equal to ``attn(x, pos)`` when every slot holds one token.
     """
     B, L, C = x.shape
@@ -237,7 +237,7 @@ def attend_slots(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None, mode: str
 
     Args:
         q: [B, h, Kq, d] (all K slots or a chunk of them); k, v: [B, h, K, d].
-        bias: [B, 1, 1, K] from :func:`litevggt.merge.plan.attention_bias`, or None (no bias: plain SDPA).
+        bias: [B, 1, 1, K] from `litevggt.merge.plan.attention_bias`, or None (no bias: plain SDPA).
         mode: ``"mask"`` (SDPA ``attn_mask``), ``"channel"`` (the bias as an extra head channel, which
             keeps mask-free flash kernels usable) or ``"auto"`` (channel on CUDA, mask elsewhere).
 

@@ -2,10 +2,10 @@
 
 A method that changes *which keys a global layer's queries see* (block-sparse attention, AVGGT's frame
 attention and K/V subsampling, HTTM's head-wise merging) is a frozen config that subclasses
-:class:`AttentionMethod`: the engine computes a global block's q, k and v as usual (norm, q/k norms,
-RoPE) and hands them to the callable that :meth:`AttentionMethod.attention_at` returns for that layer;
+`AttentionMethod`: the engine computes a global block's q, k and v as usual (norm, q/k norms,
+RoPE) and hands them to the callable that `AttentionMethod.attention_at` returns for that layer;
 the projection, residual and MLP stay the block's own. Nothing outside the method's module knows what
-it does: the runner, :func:`litevggt.engine.set_global_attention`, the cost model and the benchmarks
+it does: the runner, `litevggt.engine.set_global_attention`, the cost model and the benchmarks
 only call these methods.
 """
 
@@ -30,11 +30,11 @@ class AttentionMethod:
 
     def attention_at(self, layer: int) -> LayerAttention | None:
         """The attention of global ``layer`` (0-based), or None where the layer stays dense: usually the
-        method itself (:meth:`__call__`), or another function for layers of another kind."""
+        method itself (`__call__`), or another function for layers of another kind."""
         raise NotImplementedError
 
     def __call__(self, q: Tensor, k: Tensor, v: Tensor, num_frames: int, num_special: int, grid: tuple[int, int]) -> Tensor:
-        """The method's attention (a :data:`LayerAttention`)."""
+        """The method's attention (a `LayerAttention`)."""
         raise NotImplementedError
 
     def attention_flops(
@@ -65,9 +65,9 @@ class AttentionMethod:
         grid: tuple[int, int],
     ) -> Tensor:
         """``attend`` for this rank's queries in a sharded forward (q, k, v [B, h, Nr, d] of its frames;
-        ``shard``: the forward's :class:`~litevggt.distributed.forward.ShardComm`). Default: every rank
+        ``shard``: the forward's `ShardComm`). Default: every rank
         gathers q, k and v of all frames, runs the whole attention and keeps its own frames' outputs
-        (correct for any method; the attention itself is not split), unless :meth:`sharded_attention` gives
+        (correct for any method; the attention itself is not split), unless `sharded_attention` gives
         the method's own."""
         own = self.sharded_attention(attend)
         if own is not None:
@@ -80,7 +80,7 @@ class AttentionMethod:
 
     def sharded_attention(self, attend: LayerAttention) -> Any:
         """A sharded form of ``attend``, ``fn(q, k, v, shard, layer, num_special, grid)`` over this rank's
-        queries, that decides itself what travels; None: :meth:`sharded`'s default."""
+        queries, that decides itself what travels; None: `sharded`'s default."""
         return None
 
     def check_composes_with(self, merge: Any) -> None:

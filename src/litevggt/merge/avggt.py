@@ -25,12 +25,12 @@ Where the public material is silent (its supplement holds the exact formula), ou
   disjoint;
 - the mean pair is one per scene and head, with no log-count bias;
 - the default ``sigma`` is 4. The paper picks it per scene size: 2 at 10 frames, 4 at about 90, 9 at
-  800. :meth:`AVGGTConfig.sigma` builds the others.
+  800. `AVGGTConfig.sigma` builds the others.
 
 Computation: every path is one ``scaled_dot_product_attention``. The diagonal term, a key of its own
 for every query, is added exactly after it: the attention also runs over a reference key whose value marks an
 extra channel, which returns the softmax's normaliser, and the own key is folded in from that (see
-:func:`_with_own_key`). Where that is not accurate (logit spreads above ~80, or float16), the softmax is
+`_with_own_key`). Where that is not accurate (logit spreads above ~80, or float16), the softmax is
 written out in float32 query chunks (``query_chunk``).
 """
 
@@ -52,7 +52,7 @@ __all__ = ["AVGGTConfig", "kept_keys", "kept_index", "subsampled_attention", "sh
 #: the paper's subsampling factors and their windows (s_h, s_w)
 SIGMA_STRIDES: dict[int, tuple[int, int]] = {1: (1, 1), 2: (1, 2), 4: (2, 2), 6: (2, 3), 9: (3, 3)}
 
-#: VGGT-1B's global layers and the paper's t_early on them (what :meth:`AVGGTConfig.at_depth` scales)
+#: VGGT-1B's global layers and the paper's t_early on them (what `AVGGTConfig.at_depth` scales)
 VGGT_DEPTH, VGGT_EARLY_LAYERS = 24, 9
 
 
@@ -62,7 +62,7 @@ class AVGGTConfig(AttentionMethod):
 
     Attributes:
         early_layers: global layers ``0 .. early_layers - 1`` run as frame attention; None: the paper's 9 of
-            24 scaled to the model's depth, rounded (:meth:`at_depth`, which the engine calls).
+            24 scaled to the model's depth, rounded (`at_depth`, which the engine calls).
         stride: ``(s_h, s_w)``: keep the first patch key of every ``s_h x s_w`` window (sigma = s_h * s_w).
         keep_first_frame: the first frame keeps every key (VGGT's reference view).
         diagonal: each query also attends to its own key where that key was dropped.
@@ -118,7 +118,7 @@ class AVGGTConfig(AttentionMethod):
         return layer < self._early()
 
     def sharded_attention(self, attend: LayerAttention) -> Any:
-        """Sharded, the subsampled layers send only the kept keys (see :func:`sharded_subsampled_attention`)."""
+        """Sharded, the subsampled layers send only the kept keys (see `sharded_subsampled_attention`)."""
         return functools.partial(sharded_subsampled_attention, cfg=self) if attend is self else None
 
     def __call__(self, q: Tensor, k: Tensor, v: Tensor, num_frames: int, num_special: int, grid: tuple[int, int]) -> Tensor:
@@ -137,7 +137,7 @@ class AVGGTConfig(AttentionMethod):
         return 4.0 * batch * dim * frames * P * (kept + extra)
 
     def count_kept(self, frames: int, num_special: int, grid: tuple[int, int]) -> int:
-        """Keys kept per scene at a subsampled layer (:func:`kept_keys`, counted)."""
+        """Keys kept per scene at a subsampled layer (`kept_keys`, counted)."""
         return sum(_kept_per_frame(frames, num_special, grid, self))
 
 
@@ -164,7 +164,7 @@ def _kept_in_frame(num_special: int, grid: tuple[int, int], stride: tuple[int, i
 
 
 def _kept_per_frame(num_frames: int, num_special: int, grid: tuple[int, int], cfg: AVGGTConfig) -> list[int]:
-    """Keys :func:`kept_keys` keeps in each frame (host integers)."""
+    """Keys `kept_keys` keeps in each frame (host integers)."""
     P, kept = num_special + grid[0] * grid[1], len(_kept_in_frame(num_special, grid, cfg.stride)[0])
     return [P if f == 0 and cfg.keep_first_frame else kept for f in range(num_frames)]
 
@@ -177,7 +177,7 @@ def kept_index(
     device: torch.device | str = "cpu",
     frames: range | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """The positions a subsampled layer keeps and drops (as indices; :func:`kept_keys` as a mask), increasing,
+    """The positions a subsampled layer keeps and drops (as indices; `kept_keys` as a mask), increasing,
     built by arithmetic from the layout: no boolean indexing, so no host synchronisation and no graph break
     under ``torch.compile``. ``frames``: only those frames' positions, counted from the first of them
     (default: all ``num_frames``)."""
@@ -224,7 +224,7 @@ def subsampled_attention(
 def sharded_subsampled_attention(
     q: Tensor, k: Tensor, v: Tensor, shard: Any, layer: int, num_special: int, grid: tuple[int, int], cfg: AVGGTConfig
 ) -> Tensor:
-    """:func:`subsampled_attention` for this rank's queries in a sharded forward: q, k, v [B, h, Nr, d] of this
+    """`subsampled_attention` for this rank's queries in a sharded forward: q, k, v [B, h, Nr, d] of this
     rank's frames. Only the kept keys and values travel (gathered), and the sums of the dropped ones (one row
     per rank, added up); each rank's queries see their own keys locally. [B, h, Nr, d]."""
     frames = shard.frames

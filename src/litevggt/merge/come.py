@@ -14,10 +14,10 @@ What is taken from the authors' public code (co-me-tokens/CoMe) and paper, not t
   embedding runs unmerged).
 - **Attention bias**: ``log(group_size)`` on the keys of merged tokens (a merged token stands for
   ``group_size`` keys: the size-weighted attention of ToMe).
-- **Predictor** (:class:`ConfidencePredictor`): a linear projection to a small width (32), one
+- **Predictor** (`ConfidencePredictor`): a linear projection to a small width (32), one
   single-head transformer block over every frame's patch tokens jointly (MLP ratio 2), and two 3x3
   convolutions with reflect padding to one score per patch; trained with the pairwise logistic ranking
-  loss (:func:`ranking_loss`) against the frozen model's ``depth_conf`` averaged per patch
+  loss (`ranking_loss`) against the frozen model's ``depth_conf`` averaged per patch
   (``scripts/distill_come.py``; the authors: learning rate 1e-3, 2000 steps of 32-frame sequences).
 
 Differences, on purpose: the predictor reads the DINO output, not DINO block 15 of 24 (our micro models
@@ -228,10 +228,10 @@ def come_block(block: Any, x: Tensor, plan: GroupPlan, pos: Tensor | None, cfg: 
 
 class CoMe:
     """Co-Me for a model: its settings and its distilled predictor (an ``nn.Module`` of its own, not part of
-    the model's state dict: move it with :meth:`to`). Hand it to :func:`litevggt.engine.set_global_attention`.
+    the model's state dict: move it with `to`). Hand it to `litevggt.engine.set_global_attention`.
 
     Args:
-        predictor: a trained :class:`ConfidencePredictor` (``CoMe.load``), matching the model's width.
+        predictor: a trained `ConfidencePredictor` (``CoMe.load``), matching the model's width.
         config: the settings (default: the authors').
     """
 
@@ -271,7 +271,7 @@ class CoMe:
 
     @classmethod
     def load(cls, path: Any, config: CoMeConfig | None = None) -> "CoMe":
-        """A predictor saved by :meth:`save` (safetensors; the settings stored with it unless `config` is given),
+        """A predictor saved by `save` (safetensors; the settings stored with it unless `config` is given),
         or the name of one shipped with the package (``"micro"``: distilled from the shipped ``micro`` model by
         ``scripts/distill_come.py``)."""
         from pathlib import Path

@@ -7,7 +7,7 @@ with one change of order that makes every plan constant-size (``protection="anch
 cell destinations are picked before the protected tokens, so a cell is never left without one).
 ``MergeConfig.paper()`` is the paper's order exactly (``protection="protect_first"``).
 ``MergeConfig.official()`` (method ``"official"``) reproduces the official code's plans token for
-token, bugs included (:mod:`litevggt.merge.official`): use it with the official checkpoint only.
+token, bugs included (`litevggt.merge.official`): use it with the official checkpoint only.
 
 Layer indices here are *global-attention* layer indices (0 .. depth-1 of the aggregator's global
 blocks), not block indices of the whole aggregator.
@@ -60,7 +60,7 @@ class MergeConfig:
     Attributes:
         method: ``"ga"`` (the paper: GA-guided protection and anchors), ``"official"`` (the
             official code's plans, bugs included, for the official checkpoint; see
-            :mod:`litevggt.merge.official`: ``protection`` does not apply, ``specials_absorb``,
+            `litevggt.merge.official`: ``protection`` does not apply, ``specials_absorb``,
             ``matching`` and ``frame_window`` must keep their defaults), ``"naive"`` (a uniformly
             random destination per cell, no protection; the baseline of section 3.2) or ``"none"``
             (no merging; the model equals vanilla VGGT).
@@ -219,7 +219,7 @@ class MergeConfig:
     # ------------------------------------------------------------------ derived
     @property
     def spec(self) -> MethodSpec:
-        """What the method does (see :data:`METHODS`)."""
+        """What the method does (see `METHODS`)."""
         return METHODS[self.method]
 
     @property
@@ -285,7 +285,7 @@ class MergeConfig:
     @classmethod
     def official(cls, **overrides: Any) -> "MergeConfig":
         """The official code's plans, token for token (method ``"official"``, bugs included; see
-        :mod:`litevggt.merge.official`), recomputed at global layers 0, 6, 15, 20: for the official
+        `litevggt.merge.official`), recomputed at global layers 0, 6, 15, 20: for the official
         (Transformer-Engine) LiteVGGT checkpoint, which was fine-tuned with them."""
         return cls(**{"method": "official", "recompute_layers": (0, 6, 15, 20), "protection": "protect_first", **overrides})
 

@@ -5,7 +5,7 @@ token, vectorised over all B*S frames. Scores only rank tokens, so every map her
 least float32 (half-precision inputs give float32 maps) and follows the inputs' device.
 
 Differences from the official code, on purpose (the full list, plans included, is in docs/performance.md,
-"Official-compatible plans"; :mod:`litevggt.merge.official` reproduces the official map):
+"Official-compatible plans"; `litevggt.merge.official` reproduces the official map):
 - Sobel borders use edge-replicate padding of the gradient (zero padding invents edges along the
   image border, so protection piled up there); see `gradient_map`.
 - The variance projection is a fixed Gaussian matrix drawn from an explicit, seeded generator (the

@@ -1,11 +1,11 @@
-"""Which module builds a method's plans: the one place that maps a :class:`MergeConfig` to its planner.
+"""Which module builds a method's plans: the one place that maps a `MergeConfig` to its planner.
 
 The built-in methods (``"ga"``, ``"naive"``, ``"none"``) are planned by
-:class:`~litevggt.merge.plan.ForwardPlans` itself; a plug-in method brings a planner object
+`ForwardPlans` itself; a plug-in method brings a planner object
 (``build(plans, metric)``, ``count_kept(S, T, grid, cfg)``, ``reads_patch_tokens``) from its own
-module, and is registered in :data:`PLANNERS` by the name of its :class:`MethodSpec` flag. Everything
-else (the adapter, the cost models, the tests) asks this module: :func:`make_plans`,
-:func:`count_kept`, :func:`build_plan`.
+module, and is registered in `PLANNERS` by the name of its `MethodSpec` flag. Everything
+else (the adapter, the cost models, the tests) asks this module: `make_plans`,
+`count_kept`, `build_plan`.
 """
 
 from __future__ import annotations
@@ -46,14 +46,14 @@ def make_plans(
     generator: torch.Generator | None = None,
     comm: Any = None,
 ) -> ForwardPlans:
-    """The :class:`ForwardPlans` of one forward with the configuration's planner (see ForwardPlans;
+    """The `ForwardPlans` of one forward with the configuration's planner (see ForwardPlans;
     ``comm``: the communicator of a call that holds only some frames)."""
     return ForwardPlans(cfg, images, patch_size, num_special, proj=proj, generator=generator, planner=planner_for(cfg), comm=comm)
 
 
 def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: MergeConfig) -> int:
     """Tokens entering global attention per scene at a merged layer, for every method (see
-    :func:`litevggt.merge.plan.count_kept` for the built-in ones)."""
+    `litevggt.merge.plan.count_kept` for the built-in ones)."""
     planner = planner_for(cfg) if cfg.enabled else None
     if planner is not None:
         return planner.count_kept(num_frames, num_special, grid, cfg)
@@ -71,7 +71,7 @@ def build_plan(
     proj: torch.Tensor | torch.Generator | None = None,
     generator: torch.Generator | None = None,
 ) -> MergePlan:
-    """One plan from one layer's global-attention input: :class:`ForwardPlans` at its first plan layer.
+    """One plan from one layer's global-attention input: `ForwardPlans` at its first plan layer.
 
     Args:
         x: [B, N, C] tokens, ``N = S * (T + Hp*Wp)``; their patch tokens feed the variance map.

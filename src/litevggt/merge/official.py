@@ -3,7 +3,7 @@
 ``MergeConfig.official()`` (method ``"official"``) selects this module. It exists for the only trained
 LiteVGGT weights, the official Transformer-Engine checkpoint: they were fine-tuned with the official
 code's plans, so they should see those plans. Our own and the paper's weights use the default
-``MergeConfig()`` (:mod:`litevggt.merge.ga` and :mod:`litevggt.merge.plan`). The facts below were
+``MergeConfig()`` (`litevggt.merge.ga` and `litevggt.merge.plan`). The facts below were
 taken from the official repository (GarlicBa/LiteVGGT-repo, MIT: ``merging/merge.py``,
 ``vggt/models/aggregator.py``, ``vggt/layers/block.py``) and checked against vectors produced by
 running it unmodified (``tests/data/official_litevggt/``). What the official code does, and so what
@@ -409,8 +409,8 @@ def projection_for(proj: torch.Tensor | torch.Generator | None, channels: int, c
 
 
 class OfficialPlanner:
-    """The official method as a plug-in of :class:`~litevggt.merge.plan.ForwardPlans` (see
-    :func:`litevggt.merge.make_plans`): the official GA map once per forward, from the images and the
+    """The official method as a plug-in of `ForwardPlans` (see
+    `litevggt.merge.make_plans`): the official GA map once per forward, from the images and the
     patch-embed tokens the aggregator hands over (rounded to bf16, as the official aggregator does,
     whatever the model's dtype), then the whole official plan at every plan layer."""
 

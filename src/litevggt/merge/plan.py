@@ -212,7 +212,7 @@ def count_kept(num_frames: int, num_special: int, grid: tuple[int, int], cfg: Me
     otherwise it is an upper bound and ``Partition.kept_len`` holds the exact count per item. With
     ``protection="anchors_first"`` it is always exact (and the partition needs no host sync).
     Method ``"none"`` gives ``S * (T + Hp*Wp)``. This counts the built-in methods; a plug-in method
-    (``"official"``) counts its own: :func:`litevggt.merge.count_kept` answers for every method.
+    (``"official"``) counts its own: `litevggt.merge.count_kept` answers for every method.
 
     Args:
         num_frames: S.
@@ -356,7 +356,7 @@ def build_partition(scores: torch.Tensor | None, num_special: int, cfg: MergeCon
 
 def _partition_shape(scores: torch.Tensor | None, num_special: int, cfg: MergeConfig,
                      shape: tuple[int, int, int, int] | None, device: torch.device | str | None):
-    """(B, S, Hp, Wp, device) of a partition, every argument checked (see :func:`build_partition`)."""
+    """(B, S, Hp, Wp, device) of a partition, every argument checked (see `build_partition`)."""
     if not cfg.enabled:
         raise ValueError("MergeConfig.method 'none' builds no partition; got method='none'")
     if cfg.spec.official_compatible:
@@ -601,7 +601,7 @@ class ForwardStats:
 
     @property
     def plan_stats(self) -> dict[int, dict[str, object]]:
-        """Per plan layer, :meth:`MergePlan.stats` (computed on access: it synchronises with the device)."""
+        """Per plan layer, `MergePlan.stats` (computed on access: it synchronises with the device)."""
         return {layer: plan.stats().as_dict() for layer, plan in self.plans.items()}
 
     def kept_fraction(self, layer: int) -> float:
@@ -622,10 +622,10 @@ class ForwardStats:
 
 
 class BuiltinPlanner:
-    """The planner of the built-in methods (``"ga"``, ``"naive"``): the GA map of :mod:`litevggt.merge.ga`
-    per frame, :func:`build_partition` once per forward (naive: at every plan) and :func:`match`.
+    """The planner of the built-in methods (``"ga"``, ``"naive"``): the GA map of `litevggt.merge.ga`
+    per frame, `build_partition` once per forward (naive: at every plan) and `match`.
 
-    A planner (this one, or a plug-in such as :class:`litevggt.merge.official.OfficialPlanner`) has
+    A planner (this one, or a plug-in such as `litevggt.merge.official.OfficialPlanner`) has
     ``scores(plans, patch) -> [B, Sl, Hp, Wp]`` (per frame, for the frames the call holds),
     ``plan(plans, metric) -> MergePlan`` (from all frames' scores and metric), ``count_kept`` and
     ``reads_patch_tokens``."""
@@ -657,7 +657,7 @@ BUILTIN_PLANNER = BuiltinPlanner()
 
 class ForwardPlans:
     """The merge plans of one forward pass: the only place plans are built (every forward, the adapter
-    and :func:`litevggt.merge.build_plan` use it).
+    and `litevggt.merge.build_plan` use it).
 
     GA map -> partition -> matching. The GA map is computed once per forward, at the first plan (the
     Sobel part from the images, the variance part from that layer's normalised patch tokens); the
@@ -666,8 +666,8 @@ class ForwardPlans:
     memoised per layer, so a block recomputed in backward (activation checkpointing) gets the very
     plan of its forward. Plans are built without autograd: they are indices and counts.
 
-    The method's steps come from its *planner* (:class:`BuiltinPlanner`, or a plug-in such as
-    ``"official"``'s :class:`litevggt.merge.official.OfficialPlanner`; :func:`litevggt.merge.make_plans`
+    The method's steps come from its *planner* (`BuiltinPlanner`, or a plug-in such as
+    ``"official"``'s `litevggt.merge.official.OfficialPlanner`; `litevggt.merge.make_plans`
     picks it): this class keeps the schedule, the memo and the statistics.
 
     A call that holds only some frames (sequence parallel) hands in a communicator ``comm`` with
@@ -743,7 +743,7 @@ class ForwardPlans:
                              f"{self.grid[0]}*{self.grid[1]}")
 
     def needs_metric(self, layer: int) -> bool:
-        """Whether :meth:`plan_for` builds a new plan at `layer` (the only case that reads the metric)."""
+        """Whether `plan_for` builds a new plan at `layer` (the only case that reads the metric)."""
         return (self.cfg.merges_at(layer) and layer not in self.stats.tokens_per_layer
                 and (self.current is None or self.cfg.recompute_at(layer)))
 
@@ -752,7 +752,7 @@ class ForwardPlans:
 
         Args:
             metric: [B, N, C] the block's normalised input; the GA variance map and the cosine
-                matching read it. Only layers where :meth:`needs_metric` is True read it (None elsewhere is fine).
+                matching read it. Only layers where `needs_metric` is True read it (None elsewhere is fine).
         """
         cfg = self.cfg
         if not cfg.merges_at(layer):
@@ -773,8 +773,8 @@ class ForwardPlans:
         return self.stats.plans[self._slots[layer]]
 
     def build(self, metric: torch.Tensor) -> MergePlan:
-        """A new plan from ``metric`` [B, Nl, C] (the held tokens) now (no schedule, no memo): :meth:`plan_for`
-        and :func:`litevggt.merge.build_plan` call it."""
+        """A new plan from ``metric`` [B, Nl, C] (the held tokens) now (no schedule, no memo): `plan_for`
+        and `litevggt.merge.build_plan` call it."""
         t0 = time.perf_counter()
         B, Nl, C = metric.shape
         if self.cfg.uses_scores and self.scores is None:  # once per forward, per frame

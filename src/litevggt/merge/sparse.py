@@ -81,7 +81,7 @@ class BlockSparseConfig(AttentionMethod):
         return block_sparse_attention(q, k, v, num_frames, num_special, self)
 
     def sharded_attention(self, attend: LayerAttention) -> Any:
-        """Sharded, each rank attends only the query blocks of its own frames (:func:`sharded_block_sparse_attention`)."""
+        """Sharded, each rank attends only the query blocks of its own frames (`sharded_block_sparse_attention`)."""
         return functools.partial(sharded_block_sparse_attention, cfg=self) if attend is self else None
 
     def attention_flops(
@@ -111,7 +111,7 @@ class BlockSparseConfig(AttentionMethod):
             )
 
     def slot_attention_at(self, layer: int, plan: Any, num_special: int, tokens_per_frame: int) -> Any:
-        """Block-sparse attention over ``plan``'s slots at ``layer`` (see :func:`sparse_slot_attention`), or None."""
+        """Block-sparse attention over ``plan``'s slots at ``layer`` (see `sparse_slot_attention`), or None."""
         return None if layer < self.start_layer else sparse_slot_attention(self, plan, num_special, tokens_per_frame)
 
 
@@ -162,7 +162,7 @@ def block_sparse_attention(
         q, k, v: [B, h, N, d] after the q/k norms and RoPE; N = num_frames * P, each frame's first
             ``num_special`` tokens special.
         special: [N] bool, which tokens are special, for sequences of another layout (merged slots: see
-            :func:`sparse_slot_attention`); then ``num_frames`` and ``num_special`` are not read.
+            `sparse_slot_attention`); then ``num_frames`` and ``num_special`` are not read.
 
     Returns:
         [B, h, N, d].
@@ -193,7 +193,7 @@ def _impl(cfg: BlockSparseConfig, device: torch.device) -> str:
 def sharded_block_sparse_attention(
     q: Tensor, k: Tensor, v: Tensor, shard: Any, layer: int, num_special: int, grid: tuple[int, int], cfg: BlockSparseConfig
 ) -> Tensor:
-    """:func:`block_sparse_attention` for this rank's queries in a sharded forward (q, k, v [B, h, Nr, d] of its
+    """`block_sparse_attention` for this rank's queries in a sharded forward (q, k, v [B, h, Nr, d] of its
     frames -> [B, h, Nr, d]). Every rank gathers q, k and v (a query block's selection pools all its queries,
     and a block may cross a rank's boundary), but attends only its own special queries and the query blocks
     that hold its own patch queries: the attention is split across the ranks, not repeated on each."""
@@ -217,7 +217,7 @@ def sharded_block_sparse_attention(
 
 
 def _split_attention(q: Tensor, k: Tensor, v: Tensor, sp_idx: Tensor, pa_idx: Tensor, cfg: BlockSparseConfig) -> Tensor:
-    """:func:`block_sparse_attention` given the positions of the special (``sp_idx``) and patch tokens."""
+    """`block_sparse_attention` given the positions of the special (``sp_idx``) and patch tokens."""
     qp = q[:, :, pa_idx]  # [B, h, Lp, d]
     if _impl(cfg, q.device) == "flex":
         sel = block_selection(qp, k[:, :, pa_idx], cfg, min_blocks=0 if sp_idx.numel() else 1)
@@ -232,7 +232,7 @@ def _split_attention(q: Tensor, k: Tensor, v: Tensor, sp_idx: Tensor, pa_idx: Te
 def _patch_inputs(
     qp: Tensor, k: Tensor, v: Tensor, sp_idx: Tensor, pa_idx: Tensor, cfg: BlockSparseConfig
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """What :func:`_attend_selected` needs for the patch queries ``qp`` [B, h, Lq, d] (all, or a run of whole
+    """What `_attend_selected` needs for the patch queries ``qp`` [B, h, Lq, d] (all, or a run of whole
     query blocks): the patch keys and values, the special ones and the selection (called beside it, not
     around it: its host read stays one frame deep under ``torch.compile``)."""
     kp, vp = k[:, :, pa_idx], v[:, :, pa_idx]  # [B, h, Lp, d]

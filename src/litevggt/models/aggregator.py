@@ -43,9 +43,9 @@ class DenseRunner:
     """How the blocks of one forward run by default: each block over all tokens at once, as upstream
     does (with ``gradient_checkpointing`` in training, recomputed in backward).
 
-    :meth:`Aggregator.forward` runs one schedule of frame and global steps through a runner; other
+    `Aggregator.forward` runs one schedule of frame and global steps through a runner; other
     runners (low-memory chunks, merged global attention, frames over several processes:
-    :class:`litevggt.engine.Runner`) are handed in by the layers above and have the same methods:
+    `litevggt.engine.Runner`) are handed in by the layers above and have the same methods:
     ``embed(images) -> x [B, S, P, C]``, ``frame(block, x)``, ``prepare(block, x, layer)`` (what the
     global step of ``layer`` needs beyond its block and input, e.g. a merge plan; None here) and
     ``global_(block, x, prepared)`` (each step returns the new ``x``), ``keep(layer, half, x)`` and
@@ -174,7 +174,7 @@ class Aggregator(nn.Module):
 
     def embed_frames(self, images: Tensor, first: int = 0) -> Tensor:
         """Tokens [B, Sc, P, C] of frames ``first .. first+Sc-1`` of every scene (images [B, Sc, 3, H, W]);
-        frame 0 gets the first-frame camera/register tokens. The same values as :meth:`embed`, per chunk."""
+        frame 0 gets the first-frame camera/register tokens. The same values as `embed`, per chunk."""
         B, Sc, _, H, W = images.shape
         x = self.normalize(images)
         patch = self.patch_embed(x.reshape(B * Sc, 3, H, W))  # [B*Sc, h*w, C]
@@ -191,8 +191,8 @@ class Aggregator(nn.Module):
         """Args:
         images: [B, S, 3, H, W] in [0, 1], H and W multiples of the patch size.
         keep_all_layers: override ``cfg.keep_all_layers`` for this call.
-        runner: how the blocks run, ``runner(agg, images, kept) -> runner`` (see :class:`DenseRunner`);
-            None: ``self.runner`` when one was handed in, else :class:`DenseRunner`.
+        runner: how the blocks run, ``runner(agg, images, kept) -> runner`` (see `DenseRunner`);
+            None: ``self.runner`` when one was handed in, else `DenseRunner`.
         """
         cfg = self.cfg
         kept = kept_layers(cfg, keep_all_layers)

@@ -32,7 +32,7 @@ def autocast_for(device: torch.device | str, dtype: torch.dtype | None = None) -
 
 class VGGTModel(nn.Module):
     """Visual Geometry Grounded Transformer, the network: aggregator and heads (``config``: the architecture,
-    VGGT-1B by default; disabled heads are None and have no keys). The public :class:`litevggt.VGGT` adds
+    VGGT-1B by default; disabled heads are None and have no keys). The public `litevggt.VGGT` adds
     loading and low-memory inference and documents the outputs."""
 
     def __init__(self, config: VGGTConfig | str | None = None) -> None:
@@ -86,8 +86,8 @@ class VGGTModel(nn.Module):
     def forward_with(self, images: Tensor, query_points: Tensor | None, keep_all_layers: bool | None,
                      trunk_images: Tensor | None = None, runner: Callable[..., Any] | None = None,
                      frames: Any = None) -> dict[str, Any]:
-        """The forward on checked inputs (:meth:`prepare_inputs`), with the aggregator's blocks run by
-        ``runner`` (see :meth:`Aggregator.forward`; None: its default).
+        """The forward on checked inputs (`prepare_inputs`), with the aggregator's blocks run by
+        ``runner`` (see `Aggregator.forward`; None: its default).
 
         ``frames``: for a call that holds only some frames of the scene (sequence parallel), the object
         that gathers a head's per-frame inputs of every frame (``all(t)``) and keeps this call's frames of
@@ -140,7 +140,7 @@ class VGGTModel(nn.Module):
 
     @property
     def low_memory(self) -> Any:
-        """The low-memory configuration in use (a :class:`litevggt.lowmem.LowMemoryConfig`), or None."""
+        """The low-memory configuration in use (a `litevggt.lowmem.LowMemoryConfig`), or None."""
         return getattr(self.aggregator, "low_memory", None)
 
 

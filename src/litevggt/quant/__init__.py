@@ -8,8 +8,8 @@ is replaced; the heads (camera trunk included), norms, patch embedding and token
 Backends (one recipe for all, `FP8Recipe`; by default E4M3 with per-tensor *current* scaling):
 
 * ``"te"``: Transformer Engine ``te.Linear`` (optionally ``te.LayerNormMLP``) under ``fp8_autocast``
-  (CUDA, compute capability >= 8.9, ``pip install 'litevggt[fp8]'``); see :mod:`.te`.
-* ``"torch"``: ``torch._scaled_mm`` FP8 GEMMs (CUDA, compute capability >= 8.9); see :mod:`.torch_fp8`.
+  (CUDA, compute capability >= 8.9, ``pip install 'litevggt[fp8]'``); see `.te`.
+* ``"torch"``: ``torch._scaled_mm`` FP8 GEMMs (CUDA, compute capability >= 8.9); see `.torch_fp8`.
 * ``"emulate"``: E4M3 rounding of inputs and weights, matmul in the original precision; any device.
 * ``"off"``: nothing (removes an earlier FP8 patch).
 * ``"auto"``: te, else torch, else off on CUDA; off on any other device (logged).

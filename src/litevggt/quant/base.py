@@ -76,7 +76,7 @@ class FP8LinearBase(nn.Linear):
         return self.input_scaling.scale_for(amax_of(x)), self.weight_scaling.scale_for(amax_of(self.weight))
 
     def emulated(self, x: Tensor) -> Tensor:
-        """x [..., in] -> [..., out] with fake-quantized input and weight (see :mod:`.emulate`)."""
+        """x [..., in] -> [..., out] with fake-quantized input and weight (see `.emulate`)."""
         s_x, s_w = self.scales(x)
         return F.linear(fake_quantize(x, s_x, self.recipe), fake_quantize(self.weight, s_w, self.recipe), self.bias)
 

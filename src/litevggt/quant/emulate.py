@@ -7,7 +7,7 @@
 
 with per-tensor scales s_x, s_W from the recipe: by default current scaling, s = 448 / amax of the
 tensor itself on every call (so the output depends on x alone); with ``FP8Recipe(scaling="delayed")``
-from an amax history (see :mod:`.recipe`). It reproduces the rounding of an FP8 GEMM with FP32
+from an amax history (see `.recipe`). It reproduces the rounding of an FP8 GEMM with FP32
 accumulation, not its speed: the FP8 operands are bit for bit those the torch and te backends
 multiply (same amax, same float32 scale, same round-to-nearest-even cast).
 

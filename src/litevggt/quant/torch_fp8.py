@@ -2,7 +2,7 @@
 
 `ScaledMMFP8Linear` replaces one ``nn.Linear``. Its forward (inference) does, with the same
 per-tensor scaling as the emulate backend (current scaling by default, delayed where the recipe
-says so; see :mod:`.recipe`):
+says so; see `.recipe`):
 
     x_fp8 = cast_e4m3(clamp(x * s_x)),  W_fp8 = cast_e4m3(clamp(W * s_W))       # [M, K], [N, K]
     y = _scaled_mm(x_fp8, W_fp8.t(), scale_a=1/s_x, scale_b=1/s_W, out_dtype) + b

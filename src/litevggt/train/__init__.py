@@ -1,8 +1,8 @@
 """Training utilities: upstream VGGT's loss and ground-truth normalisation.
 
-- :class:`MultitaskLoss` (with :class:`CameraLossConfig`, :class:`DenseLossConfig`): upstream's
+- `MultitaskLoss` (with `CameraLossConfig`, `DenseLossConfig`): upstream's
   ``training/loss.py`` loss, value for value.
-- :func:`normalize_camera_extrinsics_and_points_batch`: upstream's ground-truth normalisation, which the
+- `normalize_camera_extrinsics_and_points_batch`: upstream's ground-truth normalisation, which the
   training loop applies to every batch *before* the loss (as upstream's trainer does).
 """
 

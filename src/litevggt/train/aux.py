@@ -1,6 +1,6 @@
 """Auxiliary training signals (not upstream's): a correspondence loss on global attention.
 
-:class:`AttentionCorrespondence` supervises the attention logits of chosen heads of one global block
+`AttentionCorrespondence` supervises the attention logits of chosen heads of one global block
 with **exact correspondences**: for every patch of frame ``j >= 1`` whose centre pixel's ground-truth
 3D point is visible in frame 0 (in front of it, inside it, and not occluded: its depth agrees with
 frame 0's depth map within 3%), the patch of frame 0 it lands in is the target of a cross-entropy over
@@ -92,7 +92,7 @@ def patch_correspondences(world_points: Tensor, point_masks: Tensor, depths: Ten
 
 
 class AttentionCorrespondence:
-    """The loss of :class:`AttentionCorrespondenceConfig` (module docstring)."""
+    """The loss of `AttentionCorrespondenceConfig` (module docstring)."""
 
     key = "loss_attn_corr"
 

@@ -1,10 +1,10 @@
 """Training configuration: frozen dataclasses loaded from JSON, unknown keys refused by name.
 
-:class:`TrainConfig` holds everything that decides a training run: the model (a preset, a
+`TrainConfig` holds everything that decides a training run: the model (a preset, a
 ``VGGTConfig`` JSON or an inline dict), the checkpoint to start from (optional: from scratch is
 allowed), the merge configuration active during training, the freeze patterns, the optimiser and
-its schedule (:class:`OptimConfig`), the data (:class:`DataConfig` with one or more
-:class:`SourceConfig`), the loss (the dicts :class:`litevggt.train.MultitaskLoss` takes), seeds and
+its schedule (`OptimConfig`), the data (`DataConfig` with one or more
+`SourceConfig`), the loss (the dicts `litevggt.train.MultitaskLoss` takes), seeds and
 the log / validation / checkpoint intervals. ``TrainConfig.from_json(path)`` reads one;
 ``to_dict()`` writes it back (the form stored with every checkpoint).
 
@@ -104,8 +104,8 @@ class SourceConfig:
     """One data source.
 
     Args:
-        kind: ``"synthetic"`` (scenes of :mod:`litevggt.data.synthetic` rendered on the fly), ``"scannet"``
-            or ``"7scenes"`` (the layouts read by :mod:`litevggt.eval.datasets`; see ``litevggt.train.data``).
+        kind: ``"synthetic"`` (scenes of `litevggt.data.synthetic` rendered on the fly), ``"scannet"``
+            or ``"7scenes"`` (the layouts read by `litevggt.eval.datasets`; see ``litevggt.train.data``).
         root: dataset folder (readers only).
         weight: relative probability of drawing a sample from this source.
         scenes: readers: the training scenes (default: all but ``val_scenes``); synthetic: ignored.
@@ -124,9 +124,9 @@ class SourceConfig:
             varied baselines, and rendering no longer dominates a CPU step); null: render exactly the
             sample's frames. Must be at least ``data.frames[1]``.
         rooms: synthetic: ``"default"`` (``Scene.random``: one room structure, varied details) or
-            ``"varied"`` (:func:`litevggt.data.wide.random_varied_scene`: size, materials, posters,
+            ``"varied"`` (`litevggt.data.wide.random_varied_scene`: size, materials, posters,
             objects and lights all drawn per scene). ``trajectories`` may then also name ``"wide"``
-            (:func:`litevggt.data.wide.wide_trajectory`: relative rotations up to 180 deg, parallax).
+            (`litevggt.data.wide.wide_trajectory`: relative rotations up to 180 deg, parallax).
     """
 
     kind: str = "synthetic"
@@ -289,7 +289,7 @@ class OptimConfig:
     """AdamW with linear warm-up and cosine decay, and per-group gradient clipping.
 
     Args:
-        lr_start, lr_peak, lr_end: the schedule (see :class:`litevggt.train.WarmupCosine`); the paper:
+        lr_start, lr_peak, lr_end: the schedule (see `litevggt.train.WarmupCosine`); the paper:
             1e-6 -> 4e-5 -> 7e-7.
         warmup: fraction of the steps spent in the linear warm-up (the paper: 0.05).
         weight_decay: AdamW's decoupled weight decay, on every trainable parameter (upstream: 0.05).
@@ -375,7 +375,7 @@ class TrainConfig:
         seed: seeds the initialisation, the data and the augmentations.
         amp: ``"auto"`` (bf16 autocast on CUDA with bf16 support, float32 elsewhere), ``"bf16"`` or ``"off"``.
         gradient_checkpointing: recompute each aggregator block in backward (less activation memory).
-        optim, data: see :class:`OptimConfig`, :class:`DataConfig`.
+        optim, data: see `OptimConfig`, `DataConfig`.
         loss: ``{"camera": ..., "depth": ..., "point": ...}``, the arguments of ``MultitaskLoss``.
         log_every: steps between metric rows (CSV, TensorBoard).
         val_every: steps between validations on held-out samples (0: never; also at the end when > 0).
@@ -385,7 +385,7 @@ class TrainConfig:
         max_consecutive_skips: a run stops with an error after this many optimiser steps in a row were
             skipped for a non-finite loss or gradient.
         aux: auxiliary losses that are not upstream's, or null: ``{"attention_correspondence": {"weight",
-            "layer", "heads", "depth_tol"}}`` (:mod:`litevggt.train.aux`; merging "none" and no activation
+            "layer", "heads", "depth_tol"}}`` (`litevggt.train.aux`; merging "none" and no activation
             checkpointing).
     """
 
@@ -460,7 +460,7 @@ class TrainConfig:
 
     # -- resolved parts ----------------------------------------------------------------------------
     def model_config(self):
-        """The :class:`~litevggt.VGGTConfig` of ``model``."""
+        """The `VGGTConfig` of ``model``."""
         from ..config import VGGTConfig
 
         spec = self.model
@@ -479,7 +479,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.model {spec if isinstance(spec, str) else 'object'!r}: {e}") from None
 
     def merge_config(self):
-        """The :class:`~litevggt.MergeConfig` of ``merge``."""
+        """The `MergeConfig` of ``merge``."""
         from ..merge import MergeConfig
 
         try:
@@ -490,7 +490,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.merge: {e}") from None
 
     def build_loss(self):
-        """A fresh :class:`litevggt.train.MultitaskLoss` with ``loss``."""
+        """A fresh `litevggt.train.MultitaskLoss` with ``loss``."""
         from .loss import MultitaskLoss
 
         try:

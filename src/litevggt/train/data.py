@@ -15,22 +15,22 @@ and a batch stacks ``B`` samples of the same ``S`` and ``H x W`` (``[B, S, ...]`
 
 **Sources** (``SourceConfig.kind``):
 
-- ``"synthetic"``: :mod:`litevggt.data.synthetic` scenes rendered on the fly, with exact depth and cameras.
+- ``"synthetic"``: `litevggt.data.synthetic` scenes rendered on the fly, with exact depth and cameras.
   Sample ``i`` of split ``train`` shows scene ``i`` (or ``i % num_scenes``); validation scenes use seeds
   disjoint from every training scene's.
-- ``"scannet"``, ``"7scenes"``: the layouts read by :mod:`litevggt.eval.datasets` (``ScanNet``: ``color/``,
+- ``"scannet"``, ``"7scenes"``: the layouts read by `litevggt.eval.datasets` (``ScanNet``: ``color/``,
   ``depth/`` uint16 mm, ``pose/`` world-from-camera, ``intrinsic/intrinsic_color.txt``, and the reference
   mesh the reader checks for; ``SevenScenes``: ``seq-XX/frame-*.color.png / .depth.png / .pose.txt`` with the
   protocol intrinsics), all frames of each sequence (no evaluation keyframe sampling). Depth maps of
   another size than their images are brought to the image size by nearest neighbours first. Tested on
-  scenes written by :mod:`litevggt.data.layouts`; on the real data sets only the readers' own assumptions
+  scenes written by `litevggt.data.layouts`; on the real data sets only the readers' own assumptions
   hold (e.g. ScanNet's depth is taken as registered to the colour image).
 
 **Determinism.** Everything a sample contains is a pure function of ``(seed, split, index, S, aspect)``:
 its source, scene, frames and augmentations are drawn from ``numpy.random.default_rng([seed, split,
 index])`` in a fixed order, never from a global generator. The batch of step ``t`` is a pure function of
 ``(seed, t, micro-batch, position)``, where the position is the number of samples used before it
-(:class:`DynamicBatchSampler`); that position is all an exact resume needs.
+(`DynamicBatchSampler`); that position is all an exact resume needs.
 
 **Augmentations** (training only, as upstream's ``BaseDataset.process_one_image`` and
 ``ComposedDataset``): per frame a random crop of ``scales`` of each side (capped at 1) around the principal
@@ -92,7 +92,7 @@ class RawSample:
 
 
 class Source:
-    """A data source: ``load(rng, index, num_frames, split)`` returns a :class:`RawSample`."""
+    """A data source: ``load(rng, index, num_frames, split)`` returns a `RawSample`."""
 
     kind: str = ""
 
@@ -104,7 +104,7 @@ class Source:
 
 
 class SyntheticSource(Source):
-    """Rendered rooms (:mod:`litevggt.data.synthetic`): exact depth, cameras and points.
+    """Rendered rooms (`litevggt.data.synthetic`): exact depth, cameras and points.
 
     Scene ``k`` of split ``train`` has the layout seed ``2 * (seed * 2**32 + k)``, of ``val`` that plus 1,
     so validation scenes never occur in training. The trajectory kind and the field of view come from the
@@ -182,7 +182,7 @@ class SyntheticSource(Source):
 
 
 class ReaderSource(Source):
-    """Sequences of a benchmark layout read by :mod:`litevggt.eval.datasets` (``scannet``, ``7scenes``).
+    """Sequences of a benchmark layout read by `litevggt.eval.datasets` (``scannet``, ``7scenes``).
 
     Every frame of a sequence is available (the evaluation protocols' keyframe sampling is off). A sample
     draws a sequence uniformly (upstream's ``inside_random``), a start frame, and the other frames within
@@ -579,7 +579,7 @@ class DynamicBatchSampler:
 
 
 class BatchLoader:
-    """Loads the batch of a :class:`BatchPlan`, optionally prefetching the next one in threads.
+    """Loads the batch of a `BatchPlan`, optionally prefetching the next one in threads.
 
     The content of a batch depends only on its plan, so prefetching never changes what is trained on.
 

@@ -1,9 +1,9 @@
 """Process groups for data-parallel training: torchrun's environment, or local gloo processes.
 
 ``torchrun --nproc-per-node N -m litevggt train CONFIG --out DIR`` sets ``WORLD_SIZE``, ``RANK`` and
-``LOCAL_RANK``; :func:`init_from_env` then joins the group through the one launcher,
-:mod:`litevggt.distributed.launch` (NCCL on CUDA, gloo on CPU), whose ``run_local`` also starts the
-local gloo processes of :func:`litevggt.train.run_local_group`.
+``LOCAL_RANK``; `init_from_env` then joins the group through the one launcher,
+`litevggt.distributed.launch` (NCCL on CUDA, gloo on CPU), whose ``run_local`` also starts the
+local gloo processes of `litevggt.train.run_local_group`.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def current() -> DistContext:
 
 def init_from_env(device_type: str, timeout_minutes: int = 30) -> tuple[DistContext, bool]:
     """Join the process group torchrun describes (``WORLD_SIZE > 1``), if not joined yet, with the one
-    launcher (:func:`litevggt.distributed.init_from_env`: NCCL on CUDA, gloo on the CPU).
+    launcher (`litevggt.distributed.init_from_env`: NCCL on CUDA, gloo on the CPU).
 
     Returns:
         (the context, whether this call created the group and must destroy it).

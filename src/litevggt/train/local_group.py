@@ -1,6 +1,6 @@
-"""Training in several gloo processes on one machine (CPU): :func:`run_local_group`.
+"""Training in several gloo processes on one machine (CPU): `run_local_group`.
 
-Kept apart from :mod:`litevggt.train.distributed` (the process-group helpers the trainer uses), since
+Kept apart from `litevggt.train.distributed` (the process-group helpers the trainer uses), since
 it starts trainers: the trainer imports the helpers, this module imports the trainer.
 """
 
@@ -23,13 +23,13 @@ def _train_rank(rank: int, world_size: int, config: Mapping[str, Any], out: str,
 def run_local_group(config, out: str | os.PathLike, world_size: int = 2, threads_per_process: int = 1,
                     **trainer_kwargs: Any) -> None:
     """Train ``config`` in ``world_size`` gloo processes on this machine (CPU), writing to ``out``
-    (the one launcher: :func:`litevggt.distributed.run_local`).
+    (the one launcher: `litevggt.distributed.run_local`).
 
     Args:
-        config: a :class:`~litevggt.train.TrainConfig` (or its ``to_dict()``).
+        config: a `TrainConfig` (or its ``to_dict()``).
         out: the output folder (written by rank 0).
         threads_per_process: torch threads of each process.
-        trainer_kwargs: passed to :class:`~litevggt.train.Trainer` (``max_steps``, ``resume``, ...).
+        trainer_kwargs: passed to `Trainer` (``max_steps``, ``resume``, ...).
 
     Raises:
         the first worker's exception (as ``torch.multiprocessing.ProcessRaisedException``).

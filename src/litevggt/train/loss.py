@@ -17,7 +17,7 @@ Three terms, each switched on by its configuration:
 + point.weight * (conf + reg + grad)_point``.
 
 The loss expects the ground truth **already normalised** by
-:func:`litevggt.train.normalize_camera_extrinsics_and_points_batch`, as upstream's trainer does before it
+`litevggt.train.normalize_camera_extrinsics_and_points_batch`, as upstream's trainer does before it
 calls the loss; the loss itself never normalises.
 
 Every NaN/inf in a ground truth or a per-pixel loss is replaced by 0 and the values are clamped to
@@ -430,9 +430,9 @@ class MultitaskLoss(torch.nn.Module):
 
     Args:
         camera: the camera term's configuration, or None to switch it off. Keys (see
-            :class:`CameraLossConfig`): ``weight`` (required), ``loss_type`` ("l1"), ``gamma`` (0.6),
+            `CameraLossConfig`): ``weight`` (required), ``loss_type`` ("l1"), ``gamma`` (0.6),
             ``weight_trans`` (1.0), ``weight_rot`` (1.0), ``weight_focal`` (0.5), ``pose_encoding_type``.
-        depth: the depth term's configuration, or None. Keys (see :class:`DenseLossConfig`): ``weight``
+        depth: the depth term's configuration, or None. Keys (see `DenseLossConfig`): ``weight``
             (required), ``gradient_loss_fn`` (None; "grad" or "grad+conf" for depth), ``valid_range`` (-1),
             ``gamma`` (1.0), ``alpha`` (0.2).
         point: the point term's configuration, or None; keys as ``depth`` ("normal", "normal+conf" allowed).

@@ -2,8 +2,8 @@
 
 Upstream normalises every batch in the *trainer* (``Trainer._process_batch`` calls
 ``normalize_camera_extrinsics_and_points_batch`` before the model runs), not inside the loss. So does
-litevggt: :func:`normalize_camera_extrinsics_and_points_batch` is a pure function the training loop calls
-on the ground truth, and :class:`litevggt.train.MultitaskLoss` takes the batch as it comes.
+litevggt: `normalize_camera_extrinsics_and_points_batch` is a pure function the training loop calls
+on the ground truth, and `litevggt.train.MultitaskLoss` takes the batch as it comes.
 
 The scene is moved into the first camera's frame and, with ``scale_by_points``, divided by the mean
 distance of the valid first-camera-frame points from the origin (all frames of a batch item together).

@@ -5,7 +5,7 @@ optimiser step: a ``LinearParamScheduler`` over the first ``warmup`` fraction an
 ``CosineParamScheduler`` over the rest, each on its own interval rescaled to [0, 1]. LiteVGGT's
 fine-tuning uses 5% warm-up from 1e-6 to 4e-5 and a cosine decay to 7e-7.
 
-:class:`WarmupCosine` is that function of the step alone (no hidden state), so an exact resume only needs
+`WarmupCosine` is that function of the step alone (no hidden state), so an exact resume only needs
 the step number.
 """
 
@@ -63,7 +63,7 @@ class WarmupCosine:
 
     @classmethod
     def from_optim(cls, optim, total: int) -> "WarmupCosine":
-        """The schedule of an :class:`~litevggt.train.config.OptimConfig` over ``total`` steps."""
+        """The schedule of an `OptimConfig` over ``total`` steps."""
         return cls(total=total, start=optim.lr_start, peak=optim.lr_peak, end=optim.lr_end, warmup=optim.warmup)
 
     def state_dict(self) -> dict:

@@ -16,7 +16,7 @@ A training output folder ``OUT`` holds::
 
 Each checkpoint folder is written under a hidden temporary name and renamed into place; ``LATEST`` is
 replaced atomically afterwards, so an interrupted save leaves the previous checkpoint in charge.
-:func:`load_trained` rebuilds the trained model (merging included) from a checkpoint folder.
+`load_trained` rebuilds the trained model (merging included) from a checkpoint folder.
 """
 
 from __future__ import annotations
@@ -193,7 +193,7 @@ def read_training_state(folder: Path) -> Dict[str, Any]:
 def load_trained(folder: str | os.PathLike, device: str | torch.device | None = None, fp8: str | None = "off"):
     """The model of a training checkpoint folder (or of ``OUT``: its ``LATEST``), with its merge config.
 
-    Returns a :class:`~litevggt.LiteVGGT` when the run merged tokens, else a :class:`~litevggt.VGGT`,
+    Returns a `LiteVGGT` when the run merged tokens, else a `VGGT`,
     loaded strictly with the run's architecture.
     """
     from ..config import VGGTConfig

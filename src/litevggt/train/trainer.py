@@ -2,12 +2,12 @@
 
 What one optimiser step does (upstream ``training/trainer.py``, with the differences noted):
 
-1. The learning rate of :class:`~litevggt.train.WarmupCosine` at this step is set on the optimiser.
-2. ``accum_steps`` micro-batches, each a full batch of the :class:`~litevggt.train.data.DynamicBatchSampler`:
+1. The learning rate of `WarmupCosine` at this step is set on the optimiser.
+2. ``accum_steps`` micro-batches, each a full batch of the `DynamicBatchSampler`:
    the ground truth is normalised into the first camera's frame
-   (:func:`~litevggt.train.normalize_camera_extrinsics_and_points_batch`, on the CPU in float32, as
+   (`normalize_camera_extrinsics_and_points_batch`, on the CPU in float32, as
    upstream's ``_process_batch``), the model runs under bf16 autocast on CUDA (float32 on the CPU; its
-   heads stay float32), the loss (:class:`~litevggt.train.MultitaskLoss`) is computed in float32 outside
+   heads stay float32), the loss (`MultitaskLoss`) is computed in float32 outside
    autocast, and ``objective / accum_steps`` is back-propagated (DDP synchronises on the last one only).
    Upstream splits one batch into chunks instead; here every micro-batch keeps the image budget.
 3. Per clip group (aggregator, camera head, depth head by default) the gradient norm is taken and
@@ -16,7 +16,7 @@ What one optimiser step does (upstream ``training/trainer.py``, with the differe
    gradients are dropped, a warning is logged and the step is counted as skipped (upstream logs and
    skips the backward, which with several processes would leave the others waiting). The schedule
    and the data move on. ``max_consecutive_skips`` skipped steps in a row stop the run
-   (:class:`TrainingDiverged`).
+   (`TrainingDiverged`).
 5. AdamW steps (decoupled weight decay on every trainable parameter, as upstream).
 
 Frozen parameters (``freeze`` patterns, DINO's ``mask_token``, which VGGT never uses) have
@@ -25,7 +25,7 @@ loss term reads must be frozen (it would receive no gradient, and DDP would wait
 no loss term reads is not run at all during training (its attribute is set to None for the forward and
 restored right after; its weights stay in every checkpoint).
 
-Merging is applied with :func:`litevggt.patch` before training (``merge`` in the config; ``"none"`` trains
+Merging is applied with `litevggt.patch` before training (``merge`` in the config; ``"none"`` trains
 vanilla VGGT); gradients flow through merge and unmerge, and activation checkpointing recomputes
 merged blocks with their forward's plan.
 
@@ -98,7 +98,7 @@ def _pattern_matches(pattern: str, names: Sequence[str]) -> List[str]:
 
 def select_frozen(model: nn.Module, patterns: Sequence[str]) -> List[str]:
     """Names of the parameters matched by ``patterns`` (fnmatch, or a full-match regex after ``re:``),
-    plus :data:`ALWAYS_FROZEN`, in model order.
+    plus `ALWAYS_FROZEN`, in model order.
 
     Raises:
         ValueError: naming a pattern that matches no parameter (with the model's top-level modules).
@@ -139,7 +139,7 @@ def clip_groups(trainable: Sequence[str], clip: Sequence[Tuple[str, Optional[flo
 
 
 def loss_keys(loss_cfg: Mapping[str, Any]) -> List[str]:
-    """The scalar keys :class:`MultitaskLoss` returns for this configuration, ``objective`` first."""
+    """The scalar keys `MultitaskLoss` returns for this configuration, ``objective`` first."""
     keys = ["objective"]
     for term in ("camera", "depth", "point"):
         if loss_cfg.get(term) is not None:
@@ -192,7 +192,7 @@ def _tensorboard(path: Path):
 # ---------------------------------------------------------------------------------------- the trainer
 @dataclass
 class TrainResult:
-    """What :meth:`Trainer.run` did."""
+    """What `Trainer.run` did."""
 
     status: str  # "complete" (config.steps reached), "stopped" (max_steps), "interrupted" (a signal)
     step: int
@@ -209,7 +209,7 @@ class Trainer:
 
     Args:
         config: the run.
-        out: output folder (see :mod:`litevggt.train.state` for its layout); written by rank 0 only.
+        out: output folder (see `litevggt.train.state` for its layout); written by rank 0 only.
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or a torch device. Under DDP with
             CUDA each process uses ``cuda:LOCAL_RANK``.
         resume: continue the newest checkpoint in ``out`` (its configuration must equal ``config`` but for
@@ -222,7 +222,7 @@ class Trainer:
 
     Raises (before anything is written):
         OutputExists, ResumeError, ValueError (configuration, freeze patterns, clip groups, data), and
-        :class:`~litevggt.CheckpointError` for weights that do not load.
+        `CheckpointError` for weights that do not load.
     """
 
     def __init__(self, config: TrainConfig, out: str | Path, *, device: str | torch.device = "auto",

@@ -233,7 +233,7 @@ def extri_intri_to_pose_encoding(
     image_size_hw: Sequence[float],
     pose_encoding_type: str = "absT_quaR_FoV",
 ) -> ArrayLike:
-    """The 9-number pose encoding from camera matrices (inverse of :func:`pose_encoding_to_extri_intri`).
+    """The 9-number pose encoding from camera matrices (inverse of `pose_encoding_to_extri_intri`).
 
     The quaternion is standardised to ``q_w >= 0``; ``fov_h = 2 atan((H/2)/fy)``, ``fov_w = 2 atan((W/2)/fx)``.
 
@@ -378,7 +378,7 @@ def unproject_depth_map_to_point_map(
 ) -> ArrayLike:
     """World-frame point map from depth maps and cameras (SPEC 9.3), vectorised over frames.
 
-    ``X_cam`` as in :func:`depth_to_cam_points`, then ``X_world = R^T (X_cam - t)`` for the
+    ``X_cam`` as in `depth_to_cam_points`, then ``X_world = R^T (X_cam - t)`` for the
     camera-from-world extrinsics ``[R | t]``.
 
     Numerics:

@@ -51,7 +51,7 @@ def shipped_info(name: str) -> dict[str, Any]:
 
 
 def shipped_config(name: str):
-    """The :class:`~litevggt.VGGTConfig` of a shipped checkpoint."""
+    """The `VGGTConfig` of a shipped checkpoint."""
     from ..config import VGGTConfig
 
     return VGGTConfig.from_dict(shipped_info(name)["config"])
