@@ -22,6 +22,7 @@ replaced atomically afterwards, so an interrupted save leaves the previous check
 from __future__ import annotations
 
 import json
+import errno
 import os
 import random
 import shutil
@@ -105,11 +106,19 @@ def save_training_checkpoint(out: Path, step: int, model: nn.Module, state: Mapp
     from ..io import atomic_write
 
     root = Path(out) / CHECKPOINTS
-    root.mkdir(parents=True, exist_ok=True)
     final = root / step_name(step)
-    tmp = root / f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    tmp.mkdir()
+    need = _tensor_bytes(model.state_dict()) + _tensor_bytes(state) + (1 << 20)  # + JSON files and slack
+    previous = _latest_name(root)
     try:
+        root.mkdir(parents=True, exist_ok=True)
+        free = shutil.disk_usage(root).free
+    except OSError as e:
+        raise _disk_error(root, final.name, need, previous, e) from None
+    if need > free:  # refused before a byte is written: nothing partial, LATEST unchanged
+        raise _disk_error(root, final.name, need, previous, None)
+    tmp = root / f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    try:
+        tmp.mkdir()
         save_checkpoint(model, tmp / MODEL_FILE)
         torch.save(dict(state), tmp / STATE_FILE)
         write_json(tmp / "model_config.json", model_config)
@@ -120,16 +129,72 @@ def save_training_checkpoint(out: Path, step: int, model: nn.Module, state: Mapp
             os.rename(final, old)
             shutil.rmtree(old, ignore_errors=True)
         os.rename(tmp, final)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if _out_of_space(e):  # safetensors' and torch.save's own errors for a full disk, as one clear line
+            raise _disk_error(root, final.name, need, previous, e) from None
         raise
-    with atomic_write(root / LATEST, "w") as f:
-        f.write(final.name + "\n")
+    try:
+        with atomic_write(root / LATEST, "w") as f:
+            f.write(final.name + "\n")
+    except OSError as e:
+        shutil.rmtree(final, ignore_errors=True)  # LATEST still names the previous checkpoint: keep them in step
+        raise _disk_error(root, final.name, need, previous, e) from None
     steps = sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith("step_"))
     for p in steps[:-keep] if keep > 0 else []:
         if p != final:
             shutil.rmtree(p, ignore_errors=True)
     return final
+
+
+class DiskFull(OSError):
+    """A checkpoint did not fit on its disk (nothing partial was left; ``LATEST`` names the previous one)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+def _tensor_bytes(obj: Any) -> int:
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, Mapping):
+        return sum(_tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
+
+
+def _latest_name(root: Path) -> Optional[str]:
+    try:
+        return (root / LATEST).read_text(encoding="utf-8").strip() or None
+    except OSError:
+        return None
+
+
+def _mount_point(path: Path) -> Path:
+    p = path.resolve()
+    while not os.path.ismount(p) and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _out_of_space(e: BaseException) -> bool:
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(e)
+    return any(s in text for s in ("No space left", "Disk quota exceeded", "unexpected pos", "failed writing file"))
+
+
+def _disk_error(root: Path, name: str, need: int, previous: Optional[str], cause: Optional[BaseException]) -> DiskFull:
+    try:
+        free = f"{shutil.disk_usage(root if root.exists() else root.parent).free / 2**20:.0f} MiB free"
+    except OSError:
+        free = "free space unknown"
+    kept = f"{CHECKPOINTS}/{LATEST} still names {previous}" if previous else "no checkpoint was written"
+    why = f" ({' '.join(str(cause).split())[:120]})" if cause is not None else ""
+    return DiskFull(errno.ENOSPC, f"no space for checkpoint {name} on the disk of {str(root)!r} (mounted at "
+                    f"{str(_mount_point(root if root.exists() else root.parent))!r}): it needs about {need / 2**20:.0f} MiB, "
+                    f"{free}{why}; {kept}, complete; free some space and continue with --resume")
 
 
 def clean_stale(out: Path) -> None:
