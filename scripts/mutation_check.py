@@ -6,8 +6,9 @@ one-line change that alters what the method computes (reused layers running full
 built from something other than the block's normalised input, off-by-one cells, a flipped comparison,
 ...). For each: apply it to a copy of the source tree, run the fast merge tests
 (tests/test_merge_reference.py, tests/test_merge_math.py, tests/test_lite.py, and the peers' methods'
-tests/test_come.py, tests/test_block_sparse.py, tests/test_avggt.py, tests/test_httm.py) with `-x`, restore. A mutant
-whose tests pass "survives" and is reported. Writes JSON.
+tests/test_come.py, tests/test_block_sparse.py, tests/test_avggt.py, tests/test_httm.py, and every method's layout
+sweeps tests/test_method_layouts.py) with `-x`, restore. A mutant whose tests pass "survives" and is reported.
+Writes JSON.
 
     python scripts/mutation_check.py                      # about 3-6 minutes on 2 cores
     python scripts/mutation_check.py --out benchmarks/mutation.json
@@ -29,7 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ["tests/test_merge_reference.py", "tests/test_merge_math.py", "tests/test_lite.py", "tests/test_come.py",
-         "tests/test_block_sparse.py", "tests/test_avggt.py", "tests/test_httm.py"]
+         "tests/test_block_sparse.py", "tests/test_avggt.py", "tests/test_httm.py", "tests/test_method_layouts.py"]
 
 # (file under src/litevggt, exact text, replacement, what it breaks)
 MUTANTS = [
@@ -101,6 +102,24 @@ MUTANTS = [
     ("merge/httm.py", "_means(k, *mk).to(k.dtype), _means(v, *mk).to(v.dtype)",
      "_means(k, *mk).to(k.dtype), _means(v, *mq)[:, :, : mk.num_slots].to(v.dtype)",
      "HTTM's values follow the query merges"),
+    # every layout (issue 31)
+    ("merge/httm.py", "keep = max(n - round(ratio * n), 1) if n else 0", "keep = n - round(ratio * n)",
+     "HTTM: a small block's kept count rounds to zero (its tokens take another block's or a special token's slot)"),
+    ("merge/httm.py", "return keep, min(math.ceil(dst_fraction * n), keep)",
+     "return keep, max(min(math.ceil(dst_fraction * n), keep - 1), 1)", "HTTM: a destination fewer than the block keeps"),
+    ("merge/httm.py", "keep, n_dst = _block_counts(n, ratio, self.dst_fraction)\n                match",
+     "keep, n_dst = n - round(ratio * n), _block_counts(n, ratio, self.dst_fraction)[1]\n                match",
+     "HTTM's cost: no merged token for a small block"),
+    ("merge/httm.py", "Mq = kept_q + min(math.floor(self.query_outliers * patches), merged_q)",
+     "Mq = kept_q + math.floor(self.query_outliers * patches)", "HTTM's cost counts outliers no merged query holds"),
+    ("merge/httm.py", "merged_q += n - keep + (n > keep)", "merged_q += n - keep",
+     "HTTM's cost: a block's merged queries without their destination"),
+    ("merge/sparse.py", "sel = block_selection(qp, kp, cfg, min_blocks=0 if sp_idx.numel() else 1)",
+     "sel = block_selection(qp, kp, cfg, min_blocks=0)", "block-sparse without special tokens: a query block attends nothing"),
+    ("merge/plan.py", "        k = min(k, HW - cells)\n    key = _ANCHOR_KEYS", "        k = k\n    key = _ANCHOR_KEYS",
+     "anchors first: more protected tokens than a small frame holds beside its anchors"),
+    ("merge/avggt.py", "if dropped.numel():\n        mean =", "if dropped.numel() > 1:\n        mean =",
+     "AVGGT: no mean pair for a scene that drops one key"),
 ]
 
 

@@ -44,6 +44,8 @@ def _reference(q, k, v, S, T, cfg, special_positions=None):
                     n_sel = int((prob[order].cumsum(0) <= cfg.cdf_threshold + 1e-5).sum())
                 if cfg.sparse_ratio is not None:
                     n_sel = max(n_sel, int(len(kblocks) * (1 - cfg.sparse_ratio)))
+                if not special:  # no special keys: at least the most likely block
+                    n_sel = max(n_sel, 1)
                 keys = [patch[i] for blk in order[:n_sel].tolist() for i in kblocks[blk]] + special
                 for i in qb:
                     w = torch.softmax(qq[patch[i]] @ kk[keys].T / math.sqrt(d), 0)

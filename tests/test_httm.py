@@ -32,13 +32,20 @@ def _blocks(S, HW, cfg):
     return out
 
 
+def _counts(n, ratio, cfg):
+    """(destinations, sources merged) of a block of n tokens at ratio: round(ratio * n) merged, at most every
+    source (a block of a few tokens merges into one)."""
+    r = round(ratio * n)
+    n_dst = max(min(math.ceil(cfg.dst_fraction * n), n - r), 1)
+    return n_dst, min(r, n - n_dst)
+
+
 def _groups(x, S, HW, ratio, cfg):
     """One head's patch tokens x [S*HW, d] (float64) -> merged groups (lists of patch indices)."""
     groups = []
     for block in _blocks(S, HW, cfg):
         n = len(block)
-        r = round(ratio * n)
-        n_dst = max(min(math.ceil(cfg.dst_fraction * n), n - r), 1)
+        n_dst, r = _counts(n, ratio, cfg)
         dst = [j for j in range(n) if (j * n_dst) % n < n_dst]
         src = [j for j in range(n) if j not in dst]
         xn = torch.nn.functional.normalize(x[block], dim=-1)

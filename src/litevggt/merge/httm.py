@@ -27,6 +27,11 @@ Where the paper is silent, our reading:
   the block's tokens (frame-major order).
 - **Counts**: ``r = round(ratio * tokens)`` per block; the outlier count is ``floor(query_outliers * h *
   patch tokens)`` per scene. Only tokens that were merged with others can be outliers.
+- **Small blocks**: a block of a few tokens (a frame's last run of patches, a grid smaller than a block)
+  whose kept count ``tokens - r`` rounds to zero keeps one merged token: all its tokens merge into its one
+  destination. Every block thus keeps at least one, the more it is asked to merge the fewer it keeps (never
+  the whole block back, as leaving it unmerged would), and no merged token is shared by two blocks or by a
+  patch and a special token.
 - **Special tokens** (camera, registers) are never merged.
 - **Grid remainders**: each frame's raster patch order is cut into runs of ``n_s`` and the frames into
   groups of ``n_t``. The last run and the last group may be shorter.
@@ -70,9 +75,10 @@ class HTTMConfig(AttentionMethod):
     Attributes:
         spatial_block: ``n_s``, consecutive patch tokens of a frame per merging block.
         temporal_frames: ``n_t``, consecutive frames per merging block.
-        query_merge: the fraction of each block's queries merged away (before outlier filtering).
+        query_merge: the fraction of each block's queries merged away (before outlier filtering); a block
+            keeps at least one merged query (a block of a few tokens merges into one, see the module).
         query_outliers: the fraction of queries (all heads) taken back out of their merged tokens.
-        kv_merge: the fraction of each block's keys (and values) merged away.
+        kv_merge: the fraction of each block's keys (and values) merged away; at least one kept per block.
         dst_fraction: the destinations' share of a block (ToMeSD: 25%), capped by the tokens that remain.
         start_layer: global layers before this one attend densely (the paper: 0, every layer).
         block_chunk: blocks per similarity chunk (memory only, not results).
@@ -108,36 +114,40 @@ class HTTMConfig(AttentionMethod):
         return httm_attention(q, k, v, num_frames, num_special, grid, self)
 
     def sharded_attention(self, attend: LayerAttention) -> Any:
-        """Sharded, each rank attends only its tokens' merged queries (:func:`sharded_httm_attention`)."""
+        """Sharded, each rank attends only its tokens' merged queries (`sharded_httm_attention`)."""
         return functools.partial(sharded_httm_attention, cfg=self) if attend is self else None
 
     def attention_flops(
         self, batch: int, frames: int, num_special: int, grid: tuple[int, int], dim: int, layer: int
     ) -> float | None:
         """Attention over the merged queries and keys, plus the per-block matching of both (cosine
-        scores of sources against destinations) and the outliers' distances."""
+        scores of sources against destinations) and the outliers' distances. Per head: its merged
+        queries count ``floor(query_outliers * patches)`` outliers, at most the tokens surely in merged
+        queries (each block's merged sources and one destination; only those can be outliers)."""
         if layer < self.start_layer:
             return None
         sizes = block_layout(frames, grid, self).sizes
-        kept_q = kept_k = match = 0
+        kept_q = kept_k = match = merged_q = 0
         for n in sizes:
             for ratio, is_q in ((self.query_merge, True), (self.kv_merge, False)):
                 keep, n_dst = _block_counts(n, ratio, self.dst_fraction)
                 match += (n - n_dst) * n_dst
                 if is_q:
                     kept_q += keep
+                    merged_q += n - keep + (n > keep)  # tokens surely in merged queries: the sources, a destination
                 else:
                     kept_k += keep
         patches = frames * grid[0] * grid[1]
-        Mq = kept_q + math.floor(self.query_outliers * patches) + frames * num_special
+        Mq = kept_q + min(math.floor(self.query_outliers * patches), merged_q) + frames * num_special
         Mk = kept_k + frames * num_special
         return 4.0 * batch * dim * Mq * Mk + 2.0 * batch * dim * match + 3.0 * batch * dim * patches
 
 
 def _block_counts(n: int, ratio: float, dst_fraction: float) -> tuple[int, int]:
-    """(tokens kept, destinations) of a block of ``n`` tokens merged at ``ratio``."""
-    keep = n - round(ratio * n)
-    return keep, max(min(math.ceil(dst_fraction * n), keep), 1 if n else 0)
+    """(tokens kept, destinations) of a block of ``n`` tokens merged at ``ratio``: ``n - round(ratio * n)``
+    kept, but at least one (a block whose kept count rounds to zero merges into one token, see the module)."""
+    keep = max(n - round(ratio * n), 1) if n else 0
+    return keep, min(math.ceil(dst_fraction * n), keep)
 
 
 class BlockLayout(NamedTuple):
@@ -181,7 +191,7 @@ def head_wise_merge(
     layout: BlockLayout | None = None,
 ) -> HeadMerge:
     """ToMeSD-style merging in every head and temporal block (see the module): x [B, h, N, d], q or k
-    (``layout``: :func:`block_layout` of this sequence, when the caller has it)."""
+    (``layout``: `block_layout` of this sequence, when the caller has it)."""
     B, h, N, d = x.shape
     T, HW = num_special, grid[0] * grid[1]
     P = T + HW
@@ -302,7 +312,7 @@ def _merged(q: Tensor, k: Tensor, v: Tensor, mq: HeadMerge, mk: HeadMerge) -> tu
 def sharded_httm_attention(
     q: Tensor, k: Tensor, v: Tensor, shard: Any, layer: int, num_special: int, grid: tuple[int, int], cfg: HTTMConfig
 ) -> Tensor:
-    """:func:`httm_attention` for this rank's queries in a sharded forward (q, k, v [B, h, Nr, d] of its frames
+    """`httm_attention` for this rank's queries in a sharded forward (q, k, v [B, h, Nr, d] of its frames
     -> [B, h, Nr, d]). Every rank gathers q, k and v and merges them whole (its merging blocks span 30 frames
     and its outliers are ranked over the scene), but attends only the merged queries its own tokens use:
     the attention, HTTM's cost at scale, is split across the ranks."""
