@@ -122,8 +122,33 @@ MUTANTS = [
      "AVGGT: no mean pair for a scene that drops one key"),
 ]
 
+# Upstream's preprocessing and the cameras for the original photos (issue 31): killed by their own tests (the
+# merge tests above never load an image file). (file, exact text, replacement, what it breaks). Not listed: the crop
+# and padding offsets rounded the other way (equivalent mutants: sizes are multiples of the patch size, so the
+# differences halved are even whenever the patch size is).
+PREPROCESS_TESTS = ["tests/test_preprocess_upstream.py", "tests/test_utils_images.py", "tests/test_cameras_original.py"]
+PREPROCESS_MUTANTS = [
+    ("utils/images.py", "round(h0 * (target_size / w0) / patch_size)", "round(h0 * target_size / w0 / patch_size)",
+     "sizes by another order of the float operations than upstream's"),
+    ("utils/images.py", '.resize((w, h), Image.Resampling.BICUBIC))  # [h, w, 3]',
+     '.resize((w, h), Image.Resampling.BILINEAR))  # [h, w, 3]', "bilinear instead of upstream's bicubic"),
+    ("utils/images.py", 'if img.mode == "RGBA":  # upstream', 'if False:  # upstream', "RGBA not composited onto white"),
+    ("utils/images.py", "target_size - new_h - pad_top), value=1.0", "target_size - new_h - pad_top), value=0.0",
+     "pad mode pads with black"),
+    ("utils/images.py", "return np.round(arr * 255.0).astype(np.uint8)", "return (arr * 255.0).astype(np.uint8)",
+     "float input truncated, not rounded, to 8 bit"),
+    ("utils/images.py", "if _orientation(img) != 1:", "if False:", "EXIF orientation ignored"),
+    ("utils/images.py", "np.round(arr / 257.0)", "np.round(arr / 256.0)", "16-bit greyscale scaled by 256"),
+    ("utils/images.py", "y = (xy[..., 1] + oy + 0.5) / sy - 0.5", "y = (xy[..., 1] + oy) / sy",
+     "processed -> original pixels without the pixel-centre convention"),
+    ("utils/images.py", "out[0, 2] = (K[0, 2] + self.crop_left - self.pad_left + 0.5) / sx - 0.5",
+     "out[0, 2] = (K[0, 2] + self.crop_left - self.pad_left) / sx",
+     "written intrinsics without the pixel-centre convention"),
+    ("cli.py", "depth[i][~content] = np.nan", "depth[i][~content] = depth[i][~content]", "pad mode's borders give points"),
+]
 
-def run_mutant(src_root: Path, rel: str, old: str, new: str) -> dict:
+
+def run_mutant(src_root: Path, rel: str, old: str, new: str, tests: list[str] | None = None) -> dict:
     path = src_root / "src" / "litevggt" / rel
     text = path.read_text()
     if old not in text:
@@ -131,7 +156,7 @@ def run_mutant(src_root: Path, rel: str, old: str, new: str) -> dict:
     path.write_text(text.replace(old, new, 1))
     t0 = time.perf_counter()
     env = dict(os.environ, PYTHONPATH=str(src_root / "src"), PYTHONDONTWRITEBYTECODE="1")
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *TESTS],
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *(tests or TESTS)],
                        cwd=src_root, env=env, capture_output=True, text=True)
     path.write_text(text)
     killed = r.returncode != 0
@@ -158,9 +183,18 @@ def main(argv=None) -> int:
             res = {"file": rel, "mutation": what, **run_mutant(copy, rel, old, new)}
             print(f"{res['status']:9s} {rel:20s} {what}  ({res.get('tests', '')})", flush=True)
             results.append(res)
+        pre_control = run_mutant(copy, "utils/images.py", "import glob", "import glob", PREPROCESS_TESTS)
+        if pre_control["status"] != "SURVIVED":
+            raise SystemExit(f"the preprocessing tests fail on the unmodified tree ({pre_control['tests']})")
+        for rel, old, new, what in PREPROCESS_MUTANTS:
+            res = {"file": rel, "mutation": what, "tests_run": "preprocessing",
+                   **run_mutant(copy, rel, old, new, PREPROCESS_TESTS)}
+            print(f"{res['status']:9s} {rel:20s} {what}  ({res.get('tests', '')})", flush=True)
+            results.append(res)
     survived = [r for r in results if r["status"] == "SURVIVED"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"tests": TESTS, "control": control, "mutants": results,
+    Path(args.out).write_text(json.dumps({"tests": TESTS, "preprocess_tests": PREPROCESS_TESTS, "control": control,
+                                          "mutants": results,
                                           "survived": len(survived)}, indent=1) + "\n")
     print(f"{len(results) - len(survived)} of {len(results)} mutants killed; {len(survived)} survived")
     return 1 if survived else 0

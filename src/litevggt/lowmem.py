@@ -27,7 +27,7 @@ inference only: with autograd enabled the forward refuses (wrap the call in
 ``torch.inference_mode()``). Host copies run on the compute stream (asynchronous for the host, not
 overlapped with GPU compute); the aggregator waits for them before it returns offloaded taps.
 
-`litevggt.costs.estimate` predicts the peak of each mode and :func:`litevggt.costs.
+`litevggt.costs.estimate` predicts the peak of each mode and `litevggt.costs.
 plan_low_memory` picks the chunk sizes and tap placement that fit a memory budget.
 """
 
