@@ -429,3 +429,19 @@ def test_a_truncated_video_says_how_many_frames_it_lost(tmp_path, capsys, caplog
     code, _, err = run(["reconstruct", str(video), "--out", str(tmp_path / "o"), *TINY], capsys)
     assert code == 0, err
     assert "of its 20 frames could be read" in caplog.text + err
+
+
+def test_a_cpu_run_says_how_long_it_will_take(scene_dir, tmp_path, capsys, caplog):
+    import logging
+
+    from litevggt import MergeConfig, VGGTConfig
+    from litevggt.cli import _log_cpu_time
+
+    with caplog.at_level(logging.INFO, logger="litevggt"):
+        code, _, err = run(["reconstruct", str(scene_dir), "--out", str(tmp_path / "o"), *TINY, "--device", "cpu"], capsys)
+    assert code == 0, err
+    assert "estimated inference time on this CPU: about" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="litevggt"):  # 300 frames of VGGT-1B: minutes, a warning
+        seconds = _log_cpu_time(VGGTConfig(), MergeConfig(), None, 300, 294, 518)
+    assert seconds > 600 and "min for 300 frames" in caplog.text

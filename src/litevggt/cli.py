@@ -645,6 +645,8 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             if mem.low_memory is not None:
                 model.enable_low_memory(mem.low_memory)
             logger.info("memory: %s%s", "low-memory mode, " if mem.low_memory is not None else "", mem.describe())
+            if device.type == "cpu":  # a CPU run can take minutes: say so before it starts
+                _log_cpu_time(cfg, merge, attention, S, H, W)
             timing["load_s"] = time.perf_counter() - t0
             bar.set_postfix_str(f"loaded {S} images")
             bar.update()
@@ -751,6 +753,22 @@ def _set_attention(model, name: str):
         hint = " (on the command line: --merge none)" if "token merging" in str(e) else ""
         raise UserError(f"--attention {name}: {e}{hint}") from e
     return model.aggregator.attention
+
+
+def _log_cpu_time(cfg, merge, attention, S: int, H: int, W: int) -> float:
+    """Log the cost model's estimate of the forward on this CPU (litevggt.costs at its CPU rates); returns seconds."""
+    from .costs import MachineRates, forward_cost
+
+    try:
+        seconds = forward_cost(cfg, S, H, W, None if merge.method == "none" else merge, attention=attention).time(
+            MachineRates())
+    except (ValueError, TypeError):  # a method the cost model does not cover: no estimate rather than a wrong one
+        return float("nan")
+    text = f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
+    (logger.warning if seconds > 60 else logger.info)(
+        "estimated inference time on this CPU: about %s for %d frames of %dx%d (litevggt.costs at %.0f GFLOP/s; "
+        "this machine may differ)", text, S, H, W, MachineRates().matmul_flops / 1e9)
+    return seconds
 
 
 def _plan_memory(cfg, merge, S: int, H: int, W: int, device, precision: str, mode: str, weights_loaded: bool):
