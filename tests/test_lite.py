@@ -263,3 +263,18 @@ def test_kept_fraction_refuses_a_layer_the_model_does_not_have():
     for bad in (n, 99, -1, 1.5, True):
         with pytest.raises(ValueError, match=rf"global layer of the model, an int in \[0, {n}\); got"):
             stats.kept_fraction(bad)
+
+
+def test_a_patched_model_has_last_merge_stats_like_litevggt():
+    from conftest import random_tiny
+
+    model = random_tiny()
+    keys = list(model.state_dict())
+    x = torch.rand(3, 3, 28, 42)
+    patch(model)
+    assert model.last_merge_stats is None and list(model.state_dict()) == keys
+    with torch.no_grad():
+        model(x)
+    assert model.last_merge_stats is model.aggregator.last_merge_stats and model.last_merge_stats.kept_fraction(0) < 1
+    unpatch(model)
+    assert type(model) is VGGT and not hasattr(model, "last_merge_stats")

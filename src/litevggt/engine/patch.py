@@ -149,6 +149,20 @@ def _patch_size(agg: nn.Module) -> int:
 _SUBCLASSES: dict[tuple[type, type], type] = {}
 
 
+class MergeStatsMixin:
+    """Gives a patched model (upstream's VGGT, ours) ``last_merge_stats``, as `litevggt.LiteVGGT` has: the
+    statistics of its aggregator's last forward (None before one, or with merging off)."""
+
+    @property
+    def last_merge_stats(self) -> Any:
+        aggs = [m for m in self.modules() if _MERGE_ATTR in m.__dict__]  # type: ignore[attr-defined]
+        if len(aggs) != 1:
+            raise AttributeError(
+                f"last_merge_stats: the model holds {len(aggs)} patched aggregators; read each one's last_merge_stats"
+            )
+        return getattr(aggs[0], "last_merge_stats", None)
+
+
 def _merging_class(mixin: type, base: type) -> type:
     """The (memoised) subclass of `base` with `mixin`; remembers its parent in ``_litevggt_parent``."""
     if getattr(base, "_litevggt_parent", None) is not None:
@@ -199,6 +213,8 @@ def patch(model: nn.Module, merge: MergeConfig | None = None) -> nn.Module:
         for i, blk in enumerate(agg.global_blocks):
             blk.__class__ = _merging_class(MergingBlockMixin, type(blk))
             setattr(blk, _LAYER_ATTR, i)
+    if not _is_aggregator(model) and not hasattr(type(model), "last_merge_stats"):  # model.last_merge_stats
+        model.__class__ = _merging_class(MergeStatsMixin, type(model))
     return model
 
 
