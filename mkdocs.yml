@@ -23,6 +23,10 @@ nav:
   - The micro model: micro-model.md
   - How the code is laid out: architecture.md
   - API reference: api.md
+hooks:
+  - docs/hooks/benchmark_plots.py  # the benchmark plots on the site, from benchmarks/ (no second copy)
+extra_css:
+  - stylesheets/extra.css
 plugins:
   - search
   - mkdocstrings:
@@ -46,3 +50,5 @@ markdown_extensions:
       check_paths: true
 not_in_nav: |
   micro-rotations.md
+exclude_docs: |
+  hooks/
