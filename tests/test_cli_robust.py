@@ -445,3 +445,21 @@ def test_a_cpu_run_says_how_long_it_will_take(scene_dir, tmp_path, capsys, caplo
     with caplog.at_level(logging.WARNING, logger="litevggt"):  # 300 frames of VGGT-1B: minutes, a warning
         seconds = _log_cpu_time(VGGTConfig(), MergeConfig(), None, 300, 294, 518)
     assert seconds > 600 and "min for 300 frames" in caplog.text
+
+
+def test_a_long_inference_shows_it_is_still_running(caplog):
+    import logging
+    import time
+
+    from litevggt.cli import _still_running
+
+    with caplog.at_level(logging.WARNING, logger="litevggt"):
+        with _still_running(10.0, every_s=0.05):
+            time.sleep(0.3)
+    beats = [r for r in caplog.records if "still computing" in r.getMessage()]
+    assert 2 <= len(beats) <= 8 and "of about 10 s estimated" in beats[0].getMessage()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="litevggt"):
+        with _still_running(float("nan"), every_s=0.05):  # no estimate: silent
+            time.sleep(0.15)
+    assert not caplog.records

@@ -645,8 +645,9 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             if mem.low_memory is not None:
                 model.enable_low_memory(mem.low_memory)
             logger.info("memory: %s%s", "low-memory mode, " if mem.low_memory is not None else "", mem.describe())
+            estimate = float("nan")
             if device.type == "cpu":  # a CPU run can take minutes: say so before it starts
-                _log_cpu_time(cfg, merge, attention, S, H, W)
+                estimate = _log_cpu_time(cfg, merge, attention, S, H, W)
             timing["load_s"] = time.perf_counter() - t0
             bar.set_postfix_str(f"loaded {S} images")
             bar.update()
@@ -659,7 +660,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
             t0 = time.perf_counter()
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
-            with torch.inference_mode(), autocast_for(device), \
+            with torch.inference_mode(), autocast_for(device), _still_running(estimate), \
                     (ba_run.tracking(images) if ba_run else contextlib.nullcontext()) as query_points:
                 if par is None:
                     pred = model(images.to(device), query_points=query_points)  # query points: --ba's track head
@@ -753,6 +754,35 @@ def _set_attention(model, name: str):
         hint = " (on the command line: --merge none)" if "token merging" in str(e) else ""
         raise UserError(f"--attention {name}: {e}{hint}") from e
     return model.aggregator.attention
+
+
+#: seconds between the "still computing" lines of a long inference
+HEARTBEAT_S = 30.0
+
+
+@contextlib.contextmanager
+def _still_running(estimate_s: float, every_s: float = HEARTBEAT_S):
+    """Log "still computing (elapsed of ~estimate)" every ``every_s`` while the block runs, when the estimate says
+    it takes longer than that (a long CPU forward shows no other sign of life)."""
+    import threading
+
+    if not estimate_s > every_s:  # NaN (no estimate) or short
+        yield
+        return
+    done = threading.Event()
+    t0 = time.perf_counter()
+
+    def beat() -> None:
+        while not done.wait(every_s):
+            logger.warning("still computing: %.0f s of about %.0f s estimated", time.perf_counter() - t0, estimate_s)
+
+    thread = threading.Thread(target=beat, name="litevggt-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
 
 
 def _log_cpu_time(cfg, merge, attention, S: int, H: int, W: int) -> float:
