@@ -416,10 +416,11 @@ def save_checkpoint(model_or_sd: nn.Module | Mapping[str, Tensor], path: str | o
     sd = {k: v.detach().contiguous().cpu() for k, v in sd.items()}
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    if path.suffix == ".safetensors":
+    suffix = path.suffix.lower()  # M.SAFETENSORS is a safetensors file, as read_checkpoint reads it
+    if suffix == ".safetensors":
         from safetensors.torch import save_file
         save_file(sd, str(tmp))
-    elif path.suffix in (".pt", ".pth", ".bin"):
+    elif suffix in (".pt", ".pth", ".bin"):
         torch.save(sd, str(tmp))
     else:
         raise ValueError(f"checkpoint path must end in .safetensors, .pt, .pth or .bin; got {str(path)!r}")
