@@ -399,3 +399,22 @@ def test_a_huge_image_names_the_pixel_limit(tmp_path):
     (tmp_path / "huge.png").write_bytes(png)
     with pytest.raises(ValueError, match=r"huge\.png.*decompression-bomb limit.*MAX_IMAGE_PIXELS"):
         load_image(tmp_path / "huge.png")
+
+
+def test_other_alpha_modes_are_composited_onto_white(tmp_path):
+    """Grey + alpha and a palette's transparent colour come out white, as RGBA does (upstream drops these alphas)."""
+    from PIL import Image
+
+    la = np.zeros((2, 3, 2), np.uint8)
+    la[..., 0] = 40
+    la[0, :, 1] = 0  # transparent
+    la[1, :, 1] = 255  # opaque grey 40
+    Image.fromarray(la, "LA").save(tmp_path / "la.png")
+    out = load_image(tmp_path / "la.png")
+    assert (out[0] == 255).all() and (out[1] == 40).all()
+    pal = Image.new("P", (3, 2))
+    pal.putpalette([0, 0, 0, 200, 10, 10] + [0] * 762)
+    pal.putdata([0, 0, 0, 1, 1, 1])
+    pal.save(tmp_path / "p.png", transparency=0)  # palette entry 0 (black) is transparent
+    out = load_image(tmp_path / "p.png")
+    assert (out[0] == 255).all() and out[1].tolist() == [[200, 10, 10]] * 3
