@@ -34,3 +34,11 @@ def test_demo_accuracy_in_the_readme(path):
     assert f"a constant depth per frame: {rec['constant_depth_absrel']:.3f}" in text
     m = re.search(r"relative rotation error (\d+) deg", text)
     assert m and int(m.group(1)) == round(rec["rotation_error_deg_mean"]), m
+
+
+def test_preprocessing_speed_in_the_readme():
+    rec = json.loads((ROOT / "benchmarks" / "preprocess_cpu.json").read_text())["variants"]
+    text = _text("README.md")
+    assert all(v["equal_to_upstream"] for k, v in rec.items() if not k.startswith("opencv"))
+    assert f"{rec['ours_threads_2']['speedup_vs_upstream']:.1f}x upstream's serial loading" in text
+    assert f"({rec['opencv_cubic']['speedup_vs_upstream']:.1f}x, up to {rec['opencv_cubic']['max_abs_diff_255']:.0f}/255" in text
