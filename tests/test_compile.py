@@ -164,7 +164,9 @@ def test_a_24_global_block_aggregator_with_a_peers_method_compiles_without_recom
     from litevggt.merge.httm import HTTMConfig
     from litevggt.merge.sparse import BlockSparseConfig
 
-    cfg = {"avggt": AVGGTConfig(), "httm": HTTMConfig(spatial_block=4, temporal_frames=2),
+    # HTTM without outliers here: the outlier count is data dependent (its merged-token count is a size, so a new
+    # image whose largest per-head outlier count differs compiles once more; the HTTM module says so)
+    cfg = {"avggt": AVGGTConfig(), "httm": HTTMConfig(spatial_block=4, temporal_frames=2, query_outliers=0.0),
            "block_sparse": BlockSparseConfig(query_block=8, key_block=4, sparse_ratio=0.5, cdf_threshold=None)}[method]
     torch.manual_seed(0)
     agg = set_global_attention(VGGT(TINY_24).eval(), cfg).aggregator

@@ -32,6 +32,9 @@ Where the paper is silent, our reading:
   destination. Every block thus keeps at least one, the more it is asked to merge the fewer it keeps (never
   the whole block back, as leaving it unmerged would), and no merged token is shared by two blocks or by a
   patch and a special token.
+- **Compilation**: the outlier count per head is data dependent (a host read, then the merged-token count as a
+  size), so under ``torch.compile`` a new input whose largest per-head outlier count differs compiles once more;
+  with ``query_outliers=0`` new inputs reuse the graphs.
 - **Special tokens** (camera, registers) are never merged.
 - **Grid remainders**: each frame's raster patch order is cut into runs of ``n_s`` and the frames into
   groups of ``n_t``. The last run and the last group may be shorter.
