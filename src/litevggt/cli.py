@@ -429,12 +429,7 @@ class ResultDir:
             os.chmod(self.staging, self.mode)
         if not self.had_previous:
             with _signals_blocked():
-                try:  # atomic, and never over a folder that holds anything (another run's result, a user's files)
-                    os.rename(self.staging, self.path)
-                    self.committed = True
-                except OSError as e:
-                    if e.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
-                        raise
+                self.committed = _rename_unless_taken(self.staging, self.path)
             if not self.committed:
                 raise self._unclaimed(f"--out {str(self.out)!r} was created by another process while this run was "
                                       "computing (another run's result, or a folder of yours)")
@@ -457,12 +452,7 @@ class ResultDir:
             except UserError:
                 os.rename(backup, self.path)
                 raise self._unclaimed(f"files were added to --out {str(self.out)!r} during the run") from None
-            try:
-                os.rename(self.staging, self.path)
-                self.committed = True
-            except OSError as e:
-                if e.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
-                    raise
+            self.committed = _rename_unless_taken(self.staging, self.path)
         if not self.committed:
             raise self._unclaimed(f"--out {str(self.out)!r} was created by another process during the swap; the "
                                   f"previous result is in {str(backup)!r}")
@@ -487,6 +477,18 @@ class ResultDir:
         if self.had_previous:
             return f"{str(self.out)!r} still holds the previous results, unchanged"
         return f"nothing was written to {str(self.out)!r}"
+
+
+def _rename_unless_taken(src: Path, dst: Path) -> bool:
+    """``os.rename(src, dst)``, atomic and never over a folder that holds anything (another run's result, a user's
+    files) or a file: False when ``dst`` is taken; other failures raise."""
+    try:
+        os.rename(src, dst)
+        return True
+    except OSError as e:
+        if e.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
+            raise
+        return False
 
 
 def _sibling_name(path: Path, kind: str) -> Path:
