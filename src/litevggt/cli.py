@@ -556,7 +556,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
     from .merge import MergeConfig
     from .models.vggt import autocast_for
     from .utils.geometry import pose_encoding_to_extri_intri
-    from .utils.images import load_and_preprocess_images
+    from .utils.images import MixedSizesError, load_and_preprocess_images
     from .weights import is_shipped
 
     from tqdm import tqdm
@@ -629,9 +629,7 @@ def reconstruct(args: argparse.Namespace, ctx: RunContext | None = None) -> dict
                     paths if par is None else paths[par.frames(len(paths))], mode=args.preprocess,
                     target_size=args.resolution, return_info=True,
                     mixed="pad" if args.pad_mixed or args.preprocess == "pad" or par is not None else "refuse")
-            except ValueError as e:
-                if "different sizes" not in str(e):
-                    raise
+            except MixedSizesError as e:
                 raise UserError(f"{e}; pass --pad-mixed to pad them to one size (white borders, as upstream) or use "
                                 "images from one camera") from None
             if par is not None:  # every rank read its frames: every rank's infos, for the checks and the export

@@ -469,6 +469,10 @@ def _process_one(img: np.ndarray, mode: str, target_size: int, patch_size: int) 
 _MIXED = ("pad", "refuse")
 
 
+class MixedSizesError(ValueError):
+    """Images whose processed sizes differ, with ``mixed="refuse"`` (the message names the sizes)."""
+
+
 def _assemble(items: List[Tuple[torch.Tensor, dict]], mode: str, mixed: str = "pad") -> Tuple[torch.Tensor, List[PreprocessInfo]]:
     """Stack per-image ``[3, h, w]`` tensors, padding mixed sizes with white (centred) to the max H, W (or refusing
     them, ``mixed="refuse"``)."""
@@ -477,7 +481,7 @@ def _assemble(items: List[Tuple[torch.Tensor, dict]], mode: str, mixed: str = "p
     max_w = max(t.shape[2] for t, _ in items)
     if len(shapes) > 1 and mixed == "refuse":
         counts = {hw: sum(tuple(t.shape[1:]) == hw for t, _ in items) for hw in shapes}
-        raise ValueError(f"the {len(items)} images have {len(shapes)} different sizes after {mode} preprocessing ("
+        raise MixedSizesError(f"the {len(items)} images have {len(shapes)} different sizes after {mode} preprocessing ("
                          + ", ".join(f"{n} of {h}x{w}" for (h, w), n in list(counts.items())[:4]) + ")")
     if len(shapes) > 1:
         logger.warning(
